@@ -1,0 +1,109 @@
+"""The ``bddoia`` command line. Each command is a thin adapter over one library function.
+
+Commands live in ``bddoia_tools/commands/<name>.py`` and are imported only when used (or when
+``--help`` lists them); none imports torch at module level, so ``bddoia --help`` stays fast.
+Every :class:`~bddoia_tools.errors.BddoiaError` becomes ``Error: ...`` on stderr and exit 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+
+import click
+
+from bddoia_tools import __version__
+from bddoia_tools.errors import BddoiaError
+
+#: command name -> "module:attribute". Keep in the order of the pipeline.
+COMMANDS: dict[str, str] = {
+    "synth": "bddoia_tools.commands.synth:synth",
+}
+
+
+class LazyGroup(click.Group):
+    """A group that imports a command's module only when the command is needed."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        target = COMMANDS.get(cmd_name)
+        if target is None:
+            return None
+        mod, attr = target.split(":")
+        return getattr(importlib.import_module(mod), attr)
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except BddoiaError as exc:
+            raise click.ClickException(str(exc)) from exc
+        except KeyboardInterrupt:
+            click.echo("Interrupted; outputs already written are complete, others were not made.",
+                       err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="bddoia")
+def cli() -> None:
+    """bddoia: clean, split, train, audit and report on BDD-OIA.
+
+    \b
+    A typical run on a copy of BDD-OIA (or on `bddoia synth` output):
+      bddoia clean ROOT --out OUT
+      bddoia splits OUT
+    Every command has --help with an example.
+    """
+
+
+def main() -> None:
+    cli(prog_name="bddoia")
+
+
+# ----------------------------------------------------------------------------- shared options
+# Commands import these so option names and help read the same everywhere.
+
+
+def out_option(help: str = "Output folder.", required: bool = True):
+    return click.option(
+        "--out", "out", type=click.Path(file_okay=False, path_type=Path), required=required,
+        help=help,
+    )
+
+
+def force_option(f):
+    return click.option("--force", is_flag=True, help="Overwrite existing outputs.")(f)
+
+
+def seed_option(default: int = 0):
+    return click.option("--seed", type=int, default=default, show_default=True,
+                        help="Random seed; the same seed gives the same output.")
+
+
+def workers_option(f):
+    return click.option(
+        "--workers", type=click.IntRange(min=0), default=0, show_default=True,
+        help="Worker processes (0 = all cores).",
+    )(f)
+
+
+def label_map_option(f):
+    return click.option(
+        "--label-map", type=click.Path(dir_okay=False, exists=True, path_type=Path),
+        default=None, help="JSON file renaming labels (see bddoia_tools/labels.py).",
+    )(f)
+
+
+def data_root_argument(f):
+    return click.argument("root", type=click.Path(path_type=Path))(f)
+
+
+def echo_err(msg: str) -> None:
+    click.echo(msg, err=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,577 @@
+"""Reader and writer for the released BDD-OIA annotation format (DESIGN.md §3).
+
+Files per split (``train``, ``val``, ``test``)::
+
+    {split}_25k_images_actions.json  {"images": [{"id", "file_name", ...}],
+                                      "annotations": [{"id" | "image_id", "category"}]}
+    {split}_25k_images_reasons.json  [{"reason": [21 ints], "file_name"}]   (another order)
+
+The reader never loses a record: every image entry, every unmatched annotation and every reason
+row becomes a :class:`Record`; what is wrong with it is written into ``issues`` (codes of
+:class:`bddoia_tools.schema.Issue`) and ``details`` (one sentence per issue). Only a file that is
+not JSON at all, or whose top-level shape is wrong, raises :class:`AnnotationError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bddoia_tools.errors import AnnotationError, LayoutError
+from bddoia_tools.labels import N_ACTIONS, N_REASONS
+from bddoia_tools.schema import SPLITS, Issue, actions_file, reasons_file
+
+_VIDEO_SUFFIX = re.compile(r"_\d+$")
+IMAGE_DIR_NAME = "data"
+
+
+def source_video_id(file_name: str) -> str:
+    """``dc9226f0-e1cb0a60_3.jpg`` -> ``dc9226f0-e1cb0a60``: the stem without a ``_<k>`` suffix."""
+    stem = os.path.splitext(os.path.basename(file_name.replace("\\", "/")))[0]
+    return _VIDEO_SUFFIX.sub("", stem)
+
+
+@dataclass
+class Record:
+    """One record of an annotation file, joined across the actions and reasons files.
+
+    ``actions``/``reasons`` are ``None`` when absent or invalid. ``file_name`` is the name as
+    written in the file, or ``<actions:images[3]>``-style placeholder when the entry has none.
+    """
+
+    split: str
+    file_name: str
+    image_id: int | None = None
+    actions: list[int] | None = None
+    reasons: list[int] | None = None
+    confuse: int | None = None
+    category_len: int | None = None
+    source: str = ""
+    issues: list[str] = field(default_factory=list)
+    details: list[str] = field(default_factory=list)
+
+    def flag(self, code: Issue | str, detail: str) -> None:
+        code = str(code)
+        if code not in self.issues:
+            self.issues.append(code)
+        self.details.append(f"{code}: {detail}")
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.split, self.file_name)
+
+    @property
+    def source_video_id(self) -> str:
+        return source_video_id(self.file_name)
+
+    @property
+    def has_image_entry(self) -> bool:
+        """True for records that come from an ``images`` entry with a usable file name."""
+        return not self.file_name.startswith("<") and Issue.ORPHAN_REASONS.value not in self.issues
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where a dataset's images and annotation files are."""
+
+    images_dir: Path
+    annotations_dir: Path
+
+    def actions_path(self, split: str) -> Path:
+        return self.annotations_dir / actions_file(split)
+
+    def reasons_path(self, split: str) -> Path:
+        return self.annotations_dir / reasons_file(split)
+
+
+@dataclass
+class Dataset:
+    layout: Layout
+    records: list[Record]
+    notices: list[str] = field(default_factory=list)
+    splits: tuple[str, ...] = ()
+
+    def input_files(self) -> list[Path]:
+        out = []
+        for s in self.splits:
+            out += [self.layout.actions_path(s), self.layout.reasons_path(s)]
+        return out
+
+
+# ----------------------------------------------------------------------------- layout
+
+
+def _has_annotations(d: Path) -> bool:
+    return any((d / actions_file(s)).is_file() or (d / reasons_file(s)).is_file() for s in SPLITS)
+
+
+def find_layout(
+    root: str | Path | None = None,
+    images_dir: str | Path | None = None,
+    annotations_dir: str | Path | None = None,
+) -> Layout:
+    """Locate images and annotation files.
+
+    Accepts both released layouts: the JSONs beside the images, or one level above an image
+    folder ``data/``. ``root`` may be the dataset folder or the image folder; ``images_dir`` and
+    ``annotations_dir`` override the search.
+
+    Raises:
+        LayoutError: nothing matching was found; the message lists where it looked.
+    """
+    if root is None and (images_dir is None or annotations_dir is None):
+        raise LayoutError("give a dataset ROOT, or both --images and --annotations")
+    r = Path(root) if root is not None else None
+    if r is not None and not r.is_dir():
+        raise LayoutError(f"{r}: not a folder (expected the BDD-OIA dataset folder)")
+    try:
+        if annotations_dir is not None:
+            ann = Path(annotations_dir)
+        else:
+            candidates = [r, r / IMAGE_DIR_NAME, r.parent]  # type: ignore[operator]
+            found = [c for c in candidates if c.is_dir() and _has_annotations(c)]
+            if not found:
+                names = ", ".join(actions_file(s) for s in SPLITS)
+                looked = ", ".join(str(c) for c in candidates)
+                raise LayoutError(
+                    f"{r}: no BDD-OIA annotation files ({names}) in {looked}; "
+                    "pass --annotations DIR if they are elsewhere"
+                )
+            ann = found[0]
+        if images_dir is not None:
+            img = Path(images_dir)
+        elif (ann / IMAGE_DIR_NAME).is_dir():
+            img = ann / IMAGE_DIR_NAME
+        elif r is not None and (r / IMAGE_DIR_NAME).is_dir():
+            img = r / IMAGE_DIR_NAME
+        elif r is not None and ann == r.parent:
+            img = r
+        else:
+            img = ann  # JSONs beside the images
+    except PermissionError as exc:
+        raise LayoutError(f"{exc.filename}: permission denied; make it readable") from exc
+    if not ann.is_dir():
+        raise LayoutError(f"{ann}: annotation folder does not exist")
+    if not img.is_dir():
+        raise LayoutError(f"{img}: image folder does not exist; pass --images DIR")
+    if not os.access(img, os.R_OK | os.X_OK):
+        raise LayoutError(f"{img}: image folder is not readable; check its permissions")
+    return Layout(images_dir=img, annotations_dir=ann)
+
+
+# ----------------------------------------------------------------------------- parsing helpers
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        raw = path.read_bytes()
+    except PermissionError as exc:
+        raise AnnotationError(f"{path}: permission denied; make the file readable") from exc
+    except OSError as exc:
+        raise AnnotationError(f"{path}: cannot read ({exc.strerror})") from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise AnnotationError(
+            f"{path}: not UTF-8 text (byte {exc.start}); expected a JSON annotation file"
+        ) from exc
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise AnnotationError(
+            f"{path}: not valid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}; "
+            "restore the file from the released copy"
+        ) from exc
+    except RecursionError as exc:
+        raise AnnotationError(f"{path}: JSON nested too deeply to be an annotation file") from exc
+
+
+def _shape_error(path: Path, jpath: str, expected: str, got: Any) -> AnnotationError:
+    return AnnotationError(
+        f"{path}: at {jpath} expected {expected}, found {_type_name(got)}; "
+        "this is not a BDD-OIA annotation file of the released format"
+    )
+
+
+def _type_name(v: Any) -> str:
+    if v is None:
+        return "null"
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean"}.get(
+        type(v), f"a {type(v).__name__}"
+    )
+
+
+def _is_bit(v: Any) -> bool:
+    """0/1 as int (or an integral float such as 1.0); never a bool, NaN or string."""
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, int):
+        return v in (0, 1)
+    if isinstance(v, float):
+        return not math.isnan(v) and v in (0.0, 1.0)
+    return False
+
+
+def _bits(v: Any, lengths: Sequence[int], what: str) -> tuple[list[int] | None, str | None]:
+    """Validate a 0/1 vector; return (vector, None) or (None, reason it is invalid)."""
+    if not isinstance(v, list):
+        return None, f"{what} is {_type_name(v)}, expected a list of {lengths[0]} values 0/1"
+    if len(v) not in lengths:
+        want = " or ".join(map(str, lengths))
+        return None, f"{what} has {len(v)} entries, expected {want}"
+    bad = [(i, x) for i, x in enumerate(v) if not _is_bit(x)]
+    if bad:
+        i, x = bad[0]
+        return None, f"{what}[{i}] is {x!r}; every entry must be 0 or 1"
+    return [int(x) for x in v], None
+
+
+def _valid_id(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def unsafe_path_reason(file_name: str, images_dir: Path | None) -> str | None:
+    """Why ``file_name`` may not be opened inside ``images_dir`` (None when it is safe)."""
+    if not file_name or file_name.strip() != file_name:
+        return "file name is empty or has surrounding whitespace"
+    if "\0" in file_name:
+        return "file name contains a NUL character"
+    norm = file_name.replace("\\", "/")
+    if os.path.isabs(file_name) or norm.startswith("/") or re.match(r"^[A-Za-z]:", norm):
+        return "file name is an absolute path"
+    if ".." in norm.split("/"):
+        return "file name contains '..'"
+    if images_dir is not None:
+        base = os.path.realpath(images_dir)
+        target = os.path.realpath(os.path.join(base, norm))
+        if os.path.commonpath([base, target]) != base:
+            return f"file name resolves outside the image folder (to {target})"
+    return None
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_split(
+    split: str,
+    actions_path: Path | None,
+    reasons_path: Path | None,
+    images_dir: Path | None = None,
+) -> list[Record]:
+    """Read one split's two files into records (either file may be ``None`` when absent)."""
+    records: list[Record] = []
+    by_name: dict[str, list[Record]] = defaultdict(list)
+    if actions_path is not None:
+        records = _read_actions(split, actions_path, images_dir)
+        for rec in records:
+            if not rec.file_name.startswith("<"):
+                by_name[rec.file_name].append(rec)
+    if reasons_path is None:
+        for rec in records:
+            if rec.has_image_entry:
+                rec.flag(Issue.MISSING_REASONS, f"{reasons_file(split)} is absent")
+    else:
+        records += _join_reasons(split, reasons_path, records, by_name, images_dir)
+    for rec in records:
+        _annotation_issues(rec)
+    return records
+
+
+def _read_actions(split: str, path: Path, images_dir: Path | None) -> list[Record]:
+    data = _load_json(path)
+    fname = path.name
+    if not isinstance(data, dict):
+        raise _shape_error(path, "$", "an object with 'images' and 'annotations' lists", data)
+    for key in ("images", "annotations"):
+        if key not in data:
+            raise AnnotationError(
+                f"{path}: at $ expected key '{key}' (a list), found keys {sorted(data)[:8]}; "
+                "this is not a BDD-OIA actions file"
+            )
+        if not isinstance(data[key], list):
+            raise _shape_error(path, f"$.{key}", "a list", data[key])
+
+    # annotations by the image id they refer to
+    ann_by_ref: dict[Any, list[int]] = defaultdict(list)
+    orphan_anns: list[Record] = []
+    annotations = data["annotations"]
+    for j, ann in enumerate(annotations):
+        src = f"{fname}:annotations[{j}]"
+        if not isinstance(ann, dict):
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"annotation is {_type_name(ann)}, not an object")
+            orphan_anns.append(rec)
+            continue
+        ref = ann["image_id"] if "image_id" in ann else ann.get("id")
+        if not _valid_id(ref):
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"annotation has bad image id {ref!r}")
+            orphan_anns.append(rec)
+            continue
+        ann_by_ref[ref].append(j)
+
+    images = data["images"]
+    ids_used: dict[int, int] = defaultdict(int)
+    for img in images:
+        if isinstance(img, dict):
+            iid = img.get("id", img.get("image_id"))
+            if _valid_id(iid):
+                ids_used[iid] += 1
+
+    records: list[Record] = []
+    first_by_name: dict[str, int] = {}
+    matched_refs: set[int] = set()
+    for i, img in enumerate(images):
+        src = f"{fname}:images[{i}]"
+        if not isinstance(img, dict):
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"image entry is {_type_name(img)}, not an object")
+            records.append(rec)
+            continue
+        fn = img.get("file_name")
+        if not isinstance(fn, str) or not fn:
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"image entry has file_name {fn!r}, not a name")
+            records.append(rec)
+            fn = None
+        else:
+            rec = Record(split, fn, source=src)
+            records.append(rec)
+            why = unsafe_path_reason(fn, images_dir)
+            if why:
+                rec.flag(Issue.INVALID_ANNOTATION, f"unsafe path: {why}")
+            if fn in first_by_name:
+                rec.flag(
+                    Issue.DUPLICATE_RECORD,
+                    f"same file_name as {fname}:images[{first_by_name[fn]}]",
+                )
+            else:
+                first_by_name[fn] = i
+        iid = img.get("id", img.get("image_id"))
+        if not _valid_id(iid):
+            rec.flag(Issue.INVALID_ANNOTATION, f"bad image id {iid!r} (expected an integer >= 0)")
+            continue
+        rec.image_id = iid
+        if ids_used[iid] > 1:
+            rec.flag(
+                Issue.INVALID_ANNOTATION,
+                f"image id {iid} is used by {ids_used[iid]} image entries; annotation is ambiguous",
+            )
+            matched_refs.add(iid)
+            continue
+        refs = ann_by_ref.get(iid, [])
+        matched_refs.add(iid)
+        if not refs:
+            rec.flag(Issue.INVALID_ANNOTATION, f"no annotation refers to image id {iid}")
+            continue
+        cats = [annotations[j].get("category") for j in refs]
+        if any(c != cats[0] for c in cats[1:]):
+            rec.flag(
+                Issue.INVALID_ANNOTATION,
+                f"{len(refs)} annotations for image id {iid} disagree "
+                f"(annotations{[int(j) for j in refs]})",
+            )
+            continue
+        if len(refs) > 1:
+            rec.details.append(f"note: {len(refs)} identical annotations for image id {iid}")
+        vec, why = _bits(cats[0], (N_ACTIONS, N_ACTIONS + 1), f"annotations[{refs[0]}].category")
+        if vec is None:
+            rec.flag(Issue.INVALID_ANNOTATION, why or "invalid category")
+            continue
+        rec.category_len = len(vec)
+        rec.actions = vec[:N_ACTIONS]
+        rec.confuse = vec[N_ACTIONS] if len(vec) > N_ACTIONS else None
+
+    for ref, js in ann_by_ref.items():
+        if ref not in matched_refs:
+            for j in js:
+                src = f"{fname}:annotations[{j}]"
+                rec = Record(split, f"<{src}>", image_id=ref, source=src)
+                rec.flag(Issue.INVALID_ANNOTATION, f"annotation refers to image id {ref}, "
+                         "which no image entry has")
+                orphan_anns.append(rec)
+    return records + orphan_anns
+
+
+def _join_reasons(
+    split: str,
+    path: Path,
+    records: list[Record],
+    by_name: dict[str, list[Record]],
+    images_dir: Path | None,
+) -> list[Record]:
+    """Attach reason vectors to ``records`` by file name; return the extra (orphan etc.) rows."""
+    data = _load_json(path)
+    fname = path.name
+    if not isinstance(data, list):
+        raise _shape_error(path, "$", "a list of {'reason', 'file_name'} objects", data)
+    rows: dict[str, list[tuple[int, Any]]] = defaultdict(list)
+    extra: list[Record] = []
+    for k, row in enumerate(data):
+        src = f"{fname}:[{k}]"
+        if not isinstance(row, dict):
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"reason row is {_type_name(row)}, not an object")
+            extra.append(rec)
+            continue
+        fn = row.get("file_name")
+        if not isinstance(fn, str) or not fn:
+            rec = Record(split, f"<{src}>", source=src)
+            rec.flag(Issue.INVALID_ANNOTATION, f"reason row has file_name {fn!r}, not a name")
+            extra.append(rec)
+            continue
+        rows[fn].append((k, row.get("reason")))
+
+    for fn, lst in rows.items():
+        targets = by_name.get(fn, [])
+        if not targets:
+            for k, reason in lst:
+                rec = Record(split, fn, source=f"{fname}:[{k}]")
+                vec, why = _bits(reason, (N_REASONS,), f"[{k}].reason")
+                rec.reasons = vec
+                rec.flag(
+                    Issue.ORPHAN_REASONS,
+                    f"reason row {fname}:[{k}] names an image that {actions_file(split)} lacks",
+                )
+                if vec is None:
+                    rec.flag(Issue.INVALID_ANNOTATION, why or "invalid reason")
+                if unsafe_path_reason(fn, images_dir):
+                    rec.flag(Issue.INVALID_ANNOTATION, f"unsafe path: {unsafe_path_reason(fn, images_dir)}")
+                extra.append(rec)
+            continue
+        k0, reason0 = lst[0]
+        vec, why = _bits(reason0, (N_REASONS,), f"{fname}:[{k0}].reason")
+        disagree = [k for k, r in lst[1:] if r != reason0]
+        for rec in targets:
+            if disagree:
+                rec.flag(
+                    Issue.INVALID_ANNOTATION,
+                    f"{len(lst)} reason rows for this file disagree ({fname}:{[k for k, _ in lst]})",
+                )
+            elif vec is None:
+                rec.flag(Issue.INVALID_ANNOTATION, why or "invalid reason")
+            else:
+                rec.reasons = list(vec)
+        for k, reason in lst[1:]:
+            rec = Record(split, fn, source=f"{fname}:[{k}]")
+            rec.reasons, _ = _bits(reason, (N_REASONS,), "reason")
+            rec.flag(Issue.DUPLICATE_RECORD, f"second reason row for {fn} (first is [{k0}])")
+            extra.append(rec)
+
+    for rec in records:
+        if rec.has_image_entry and rec.file_name not in rows:
+            rec.flag(Issue.MISSING_REASONS, f"{fname} has no row for this file")
+    return extra
+
+
+def _annotation_issues(rec: Record) -> None:
+    """Empty and confuse codes, which follow from the label vectors alone."""
+    if rec.actions is not None and not any(rec.actions):
+        rec.flag(Issue.EMPTY_ACTIONS, "all four actions are 0")
+    if rec.reasons is not None and not any(rec.reasons):
+        rec.flag(Issue.EMPTY_REASONS, "all 21 explanations are 0")
+    if rec.confuse == 1:
+        rec.flag(Issue.CONFUSE, "category[4] (confuse) is 1; the reference protocol drops it")
+
+
+def read_dataset(
+    root: str | Path | None = None,
+    *,
+    images_dir: str | Path | None = None,
+    annotations_dir: str | Path | None = None,
+    splits: Iterable[str] = SPLITS,
+) -> Dataset:
+    """Read every split's annotation files of a BDD-OIA copy (see :func:`find_layout`).
+
+    Returns:
+        A :class:`Dataset` whose records are in split order, then file order.
+
+    Raises:
+        LayoutError: no annotation files found.
+        AnnotationError: a file is not JSON or has the wrong top-level shape.
+    """
+    layout = find_layout(root, images_dir, annotations_dir)
+    records: list[Record] = []
+    notices: list[str] = []
+    present = []
+    for split in splits:
+        if split not in SPLITS:
+            raise LayoutError(f"unknown split {split!r}; splits are {', '.join(SPLITS)}")
+        ap, rp = layout.actions_path(split), layout.reasons_path(split)
+        a_ok, r_ok = ap.is_file(), rp.is_file()
+        if not a_ok and not r_ok:
+            notices.append(f"split {split}: no annotation files in {layout.annotations_dir}")
+            continue
+        if not a_ok:
+            notices.append(f"split {split}: {ap.name} is absent; every reason row is an orphan")
+        if not r_ok:
+            notices.append(f"split {split}: {rp.name} is absent; every image lacks reasons")
+        present.append(split)
+        records += read_split(split, ap if a_ok else None, rp if r_ok else None, layout.images_dir)
+    if not present:
+        raise LayoutError(f"{layout.annotations_dir}: no split has annotation files")
+    return Dataset(layout=layout, records=records, notices=notices, splits=tuple(present))
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _dump(path: Path, obj: Any) -> None:
+    from bddoia_tools.tables import write_bytes_atomic
+
+    write_bytes_atomic(path, json.dumps(obj, separators=(",", ":")).encode("utf-8"))
+
+
+def write_raw_split(
+    annotations_dir: str | Path,
+    split: str,
+    images: list[Any],
+    annotations: list[Any],
+    reasons: list[Any],
+) -> tuple[Path, Path]:
+    """Write one split's two files from raw JSON-able entries (used to plant defects)."""
+    d = Path(annotations_dir)
+    ap, rp = d / actions_file(split), d / reasons_file(split)
+    _dump(ap, {"images": images, "annotations": annotations})
+    _dump(rp, reasons)
+    return ap, rp
+
+
+def write_split(
+    annotations_dir: str | Path,
+    split: str,
+    records: Sequence[Record],
+    *,
+    seed: int | None = 0,
+    category_len: int | None = None,
+) -> tuple[Path, Path]:
+    """Write records in the released format: one image + annotation + reason row each.
+
+    Args:
+        records: records with ``actions`` and ``reasons`` set; ``image_id`` is used when set,
+            else the position. ``confuse`` goes into a 5th ``category`` entry.
+        seed: reason rows are shuffled with this seed, as in the release (None keeps order).
+        category_len: force 4 or 5 entries; default: 5 where ``confuse`` is set (or
+            ``category_len == 5``), else 4.
+    """
+    images, anns, reasons = [], [], []
+    for i, rec in enumerate(records):
+        if rec.actions is None or rec.reasons is None:
+            raise ValueError(f"record {rec.file_name} has no actions or reasons to write")
+        iid = rec.image_id if rec.image_id is not None else i
+        images.append({"id": iid, "file_name": rec.file_name})
+        n = category_len or (5 if rec.confuse is not None or rec.category_len == 5 else 4)
+        cat = [*rec.actions, rec.confuse or 0] if n == 5 else list(rec.actions)
+        anns.append({"id": iid, "category": cat})
+        reasons.append({"reason": list(rec.reasons), "file_name": rec.file_name})
+    if seed is not None:
+        random.Random(seed).shuffle(reasons)
+    return write_raw_split(annotations_dir, split, images, anns, reasons)

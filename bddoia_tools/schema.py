@@ -1,0 +1,90 @@
+"""Names that on-disk contracts rely on: splits, file names, issue codes, manifest columns.
+
+Issue codes and column names live here and are imported, never retyped (DESIGN.md §4).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+
+
+def actions_file(split: str) -> str:
+    return f"{split}_25k_images_actions.json"
+
+
+def reasons_file(split: str) -> str:
+    return f"{split}_25k_images_reasons.json"
+
+
+class Issue(str, Enum):
+    """Issue codes of the clean manifest (DESIGN.md §4). ``str`` values are what is stored."""
+
+    EXACT_DUPLICATE = "exact_duplicate"
+    NEAR_DUPLICATE = "near_duplicate"
+    CROSS_SPLIT_DUPLICATE = "cross_split_duplicate"
+    LABEL_CONFLICT = "label_conflict"
+    EMPTY_ACTIONS = "empty_actions"
+    EMPTY_REASONS = "empty_reasons"
+    CONFUSE = "confuse"
+    MISSING_IMAGE = "missing_image"
+    CORRUPT_IMAGE = "corrupt_image"
+    BAD_SIZE = "bad_size"
+    MISSING_REASONS = "missing_reasons"
+    ORPHAN_REASONS = "orphan_reasons"
+    INVALID_ANNOTATION = "invalid_annotation"
+    DUPLICATE_RECORD = "duplicate_record"
+    INCONSISTENT_LABELS = "inconsistent_labels"
+
+    def __str__(self) -> str:  # so f-strings give the stored code
+        return self.value
+
+
+ISSUE_CODES: tuple[str, ...] = tuple(i.value for i in Issue)
+
+#: Codes that drop a record (``keep = False``). The others are informational:
+#: - cross_split_duplicate / label_conflict describe a duplicate group; the group's keeper
+#:   stays (its non-keepers are dropped as exact/near duplicates anyway);
+#: - inconsistent_labels flags a record that breaks a learned rule for a person to look at
+#:   (the audit ranks these); dropping it would silently remove rare but real scenes.
+DROPPING_ISSUES: frozenset[str] = frozenset(
+    {
+        Issue.EXACT_DUPLICATE.value,
+        Issue.NEAR_DUPLICATE.value,
+        Issue.EMPTY_ACTIONS.value,
+        Issue.EMPTY_REASONS.value,
+        Issue.CONFUSE.value,
+        Issue.MISSING_IMAGE.value,
+        Issue.CORRUPT_IMAGE.value,
+        Issue.BAD_SIZE.value,
+        Issue.MISSING_REASONS.value,
+        Issue.ORPHAN_REASONS.value,
+        Issue.INVALID_ANNOTATION.value,
+        Issue.DUPLICATE_RECORD.value,
+    }
+)
+
+#: Manifest columns (DESIGN.md §4), in the order they are written.
+MANIFEST_COLUMNS: tuple[str, ...] = (
+    "split",
+    "file_name",
+    "image_id",
+    "source_video_id",
+    "actions",
+    "reasons",
+    "confuse",
+    "source",
+    "sha256",
+    "pixel_hash",
+    "phash",
+    "width",
+    "height",
+    "dup_group",
+    "keep",
+    "issues",
+    "details",
+)
+
+#: Released image size (width, height).
+IMAGE_SIZE: tuple[int, int] = (1280, 720)
