@@ -18,6 +18,7 @@ from bddoia_tools.errors import BddoiaError
 
 #: command name -> "module:attribute". Keep in the order of the pipeline.
 COMMANDS: dict[str, str] = {
+    "inspect": "bddoia_tools.commands.inspect:inspect",
     "synth": "bddoia_tools.commands.synth:synth",
 }
 

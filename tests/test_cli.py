@@ -1,0 +1,43 @@
+"""CLI-wide contracts: help texts with examples, README coverage, no torch for --help."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from bddoia_tools.cli import COMMANDS, cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_every_command_has_help_with_example_and_is_in_readme(name):
+    res = CliRunner().invoke(cli, [name, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Example" in res.output, f"`bddoia {name} --help` has no example"
+    assert f"bddoia {name}" in (ROOT / "README.md").read_text(), f"README does not mention {name}"
+
+
+def test_help_does_not_import_torch():
+    code = (
+        "import sys; from bddoia_tools.cli import cli\n"
+        "try:\n    cli(['--help'])\nexcept SystemExit:\n    pass\n"
+        "for name in ('inspect', 'synth', 'clean', 'splits'):\n"
+        "    try:\n        cli([name, '--help'])\n    except SystemExit:\n        pass\n"
+        "import bddoia_tools.oia_format\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+
+
+def test_unknown_command_exits_2():
+    res = CliRunner().invoke(cli, ["nope"])
+    assert res.exit_code == 2
+
+
+def test_python_m_entry_point():
+    res = subprocess.run([sys.executable, "-m", "bddoia_tools", "--version"], capture_output=True,
+                         text=True, check=True)
+    assert "bddoia" in res.stdout
