@@ -14,6 +14,7 @@ not JSON at all, or whose top-level shape is wrong, raises :class:`AnnotationErr
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -250,11 +251,19 @@ def unsafe_path_reason(file_name: str, images_dir: Path | None) -> str | None:
     if ".." in norm.split("/"):
         return "file name contains '..'"
     if images_dir is not None:
-        base = os.path.realpath(images_dir)
-        target = os.path.realpath(os.path.join(base, norm))
-        if os.path.commonpath([base, target]) != base:
-            return f"file name resolves outside the image folder (to {target})"
+        base = _realpath(str(images_dir))
+        joined = os.path.join(base, norm)
+        # A plain name can only escape through a symlink; skip the costly realpath otherwise.
+        if "/" in norm or os.path.islink(joined):
+            target = os.path.realpath(joined)
+            if os.path.commonpath([base, target]) != base:
+                return f"file name resolves outside the image folder (to {target})"
     return None
+
+
+@functools.lru_cache(maxsize=64)
+def _realpath(p: str) -> str:
+    return os.path.realpath(p)
 
 
 # ----------------------------------------------------------------------------- reading
