@@ -1,0 +1,63 @@
+"""``bddoia synth OUT``: write a synthetic BDD-OIA (released layout, planted defects)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import click
+
+from bddoia_tools.cli import force_option, seed_option, workers_option
+
+_SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
+
+
+def _parse_size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
+    m = _SIZE.match(value)
+    if not m:
+        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT, e.g. 1280x720 or 320x180")
+    return int(m.group(1)), int(m.group(2))
+
+
+@click.command(
+    "synth",
+    epilog="Example: bddoia synth /tmp/synth --n 2000 --seed 0  (then: bddoia clean /tmp/synth "
+    "--out /tmp/clean)",
+)
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--n", "n", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Number of distinct image file names over all splits.")
+@seed_option()
+@click.option("--size", default="1280x720", show_default=True, callback=_parse_size,
+              help="Image size WIDTHxHEIGHT (released: 1280x720; 320x180 for quick tests).")
+@click.option("--no-defects", is_flag=True,
+              help="Plant no defects, label noise or ambiguous scenes (a clean dataset).")
+@workers_option
+@force_option
+def synth(out: Path, n: int, seed: int, size: tuple[int, int], no_defects: bool, workers: int,
+          force: bool) -> None:
+    """Render dashcam-like scenes in the released BDD-OIA layout, with known defects.
+
+    Writes OUT/data/*.jpg, the six {train,val,test}_25k_images_{actions,reasons}.json files,
+    OUT/boxes.parquet (one row per object) and OUT/truth.json (every planted defect, label
+    flip, ambiguous scene, hard negative and shared video). Labels follow documented rules
+    (docs/SYNTH.md). The same --seed gives byte-identical output for any --workers.
+    """
+    from bddoia_tools.synth import generate
+
+    s = generate(out, n=n, seed=seed, size=size, defects=not no_defects, workers=workers,
+                 force=force)
+    per_split = ", ".join(f"{k} {v}" for k, v in s["images"].items())
+    click.echo(f"Wrote {s['files']} image files to {Path(s['out']) / 'data'} "
+               f"({s['size'][0]}x{s['size'][1]}); image entries: {per_split}; "
+               f"{s['reason_rows']} reason rows.")
+    if s["defects"]:
+        planted = ", ".join(f"{k} {v}" for k, v in s["defects"].items())
+        click.echo(f"Planted defects: {planted}.")
+    else:
+        click.echo("Planted defects: none.")
+    click.echo(f"Also {s['flipped_labels']} flipped labels, {s['ambiguous']} ambiguous scenes, "
+               f"{s['hard_negatives']} hard-negative pairs, {s['shared_videos']} shared videos; "
+               f"{s['boxes']} boxes.")
+    click.echo(f"Truth in {Path(s['out']) / 'truth.json'}; took {s['seconds']:.1f} s "
+               f"with {s['workers']} workers.")

@@ -1,0 +1,756 @@
+"""``bddoia synth``: a synthetic BDD-OIA in the released layout, with known, planted defects.
+
+The output folder looks like a copy of the released dataset (DESIGN.md §3, docs/CONTRACTS.md)::
+
+    OUT/data/*.jpg                                 every split's images, one flat folder
+    OUT/{train,val,test}_25k_images_actions.json   {"images": [...], "annotations": [...]}
+    OUT/{train,val,test}_25k_images_reasons.json   [{"reason": [21], "file_name"}], shuffled
+    OUT/boxes.parquet                              one row per object (truth boxes)
+    OUT/truth.json                                 what was planted where
+
+Scenes, their drawing and the label rules live in :mod:`bddoia_tools.synth_render` (see its
+docstring for the rules). This module plans a dataset (pure: :func:`plan`), renders its images
+in worker processes and writes the files (:func:`generate`).
+
+Sizes. ``n`` is the number of distinct image file names over all splits (images that exist,
+that are missing, and orphan reason rows). Scenes come from source videos: most give one frame
+(``<8hex>-<8hex>.jpg``), about 7 % give 2-4 frames (``<video>_<k>.jpg``, the same place with
+objects moved a little). Videos are split about 16,082 : 2,270 : 4,572; a few multi-frame videos
+have a frame in a second split (``shared_videos``).
+
+Planted defects (unless ``defects=False``; counts scale with ``n``, each kind at least once when
+``n >= 200``, see :data:`DEFECT_RATES`), each in ``truth.json`` under its issue code:
+
+* exact duplicates: a byte copy (``exact_bytes``), or the same JPEG with an added COM segment
+  (``exact_pixels``: same decoded pixels, other bytes); a quarter of byte copies sit in another
+  split (also ``cross_split_duplicate``);
+* near duplicates (``near_duplicate``), of the kinds of :data:`synth_render.PERTURB_KINDS`
+  (JPEG quality ~40, brightness/contrast +-8-15 %, shift 1-2 % of the width, zoom 2-4 %,
+  Gaussian noise); a third in another split (also ``cross_split_duplicate``), a quarter with
+  different labels (also ``label_conflict``);
+* ``empty_actions``, ``empty_reasons`` (and both at once), ``confuse`` (category[4] = 1);
+* ``missing_image`` (in the JSON, no file), ``corrupt_image`` (zero bytes, truncated JPEG,
+  HTML named .jpg), ``bad_size`` (an image of half the size);
+* ``missing_reasons`` (no reason row), ``orphan_reasons`` (a reason row, no image entry, no
+  file), one ``invalid_annotation`` (a 3-entry category), one ``duplicate_record`` (an image
+  entry repeated with its own id and annotation).
+
+Besides defects, ``truth.json`` lists ``flipped_labels`` (label noise, ~3 % of images, one label
+each, with the value the scene rules give), ``ambiguous`` scenes (very dark, fogged or occluded,
+~1 %), ``hard_negatives`` (pairs of different scenes at the same place, ~5 % of images, which a
+duplicate finder must not flag) and ``shared_videos``. Originals of duplicates, hard negatives,
+flipped and ambiguous images carry no other defect.
+
+Determinism: the plan depends only on ``(n, seed, size, defects)``; each image is rendered from
+a seed derived from ``(seed, index)``, so the output is byte-identical for any ``workers``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from bddoia_tools.errors import BddoiaError, ConfigError, OutputExistsError
+from bddoia_tools.labels import LABEL_CODES, N_ACTIONS
+from bddoia_tools.oia_format import IMAGE_DIR_NAME, write_raw_split
+from bddoia_tools.progress import progress
+from bddoia_tools.schema import SPLITS, Issue
+from bddoia_tools.synth_render import (
+    OCCLUSIONS,
+    PERTURB_KINDS,
+    Scene,
+    apply_perturb,
+    encode_jpeg,
+    nudge,
+    perturb,
+    perturb_matrix,
+    perturb_params,
+    random_scene,
+    render,
+    scene_boxes,
+    scene_labels,
+    vary_foreground,
+)
+from bddoia_tools.tables import provenance, write_json_atomic, write_parquet
+
+__all__ = [
+    "DEFECT_RATES",
+    "SPLIT_SIZES",
+    "Item",
+    "Plan",
+    "Scene",
+    "SynthConfig",
+    "defect_counts",
+    "generate",
+    "make_image_bytes",
+    "perturb",
+    "plan",
+    "random_scene",
+    "render",
+    "scene_boxes",
+    "scene_labels",
+    "vary_foreground",
+]
+
+#: Released split sizes; synthetic splits follow their proportions.
+SPLIT_SIZES: dict[str, int] = {"train": 16082, "val": 2270, "test": 4572}
+
+#: Planted defects (and other truth lists) as a fraction of ``n``. Kinds with rate 0 are planted
+#: exactly once. Each kind is planted at least once when ``n >= MIN_N_ALL_KINDS``.
+DEFECT_RATES: dict[str, float] = {
+    "exact_bytes": 0.015,
+    "exact_pixels": 0.01,
+    "near": 0.04,
+    "empty_actions": 0.01,
+    "empty_reasons": 0.01,
+    "empty_both": 0.005,
+    "confuse": 0.02,
+    "missing_image": 0.004,
+    "zero_bytes": 0.004,
+    "truncated": 0.004,
+    "not_an_image": 0.004,
+    "wrong_size": 0.004,
+    "missing_reasons": 0.005,
+    "orphan_reasons": 0.005,
+    "invalid_annotation": 0.0,
+    "duplicate_record": 0.0,
+    "flipped": 0.03,
+    "ambiguous": 0.01,
+    "hard_negative_pairs": 0.025,  # pairs: 5 % of images
+    "shared_videos": 0.002,
+}
+MIN_N_ALL_KINDS = 200
+FIVE_ENTRY_SHARE = 0.78  # ~18,000 of 22,924 released records have a 5-entry category
+MULTI_FRAME_SHARE = 0.07  # share of source videos that give 2-4 frames
+MIN_SIZE, MAX_SIZE = (64, 36), (4096, 4096)
+
+_NOT_AN_IMAGE = b"<!DOCTYPE html>\n<html><body><h1>404 Not Found</h1></body></html>\n"
+_COM_TEXT = b"bddoia synth: same pixels, other bytes"
+_FILE_OPS = ("scene", "exact_bytes", "exact_pixels", *PERTURB_KINDS, "zero_bytes", "truncated",
+             "not_an_image", "wrong_size", "missing")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """The resolved options of one ``bddoia synth`` run (saved in boxes.parquet metadata)."""
+
+    n: int
+    seed: int = 0
+    size: tuple[int, int] = (1280, 720)  # (W, H) as released
+    defects: bool = True
+    workers: int = 0  # 0 = all cores
+
+    def validate(self) -> None:
+        if self.n < 1:
+            raise ConfigError(f"--n must be at least 1, got {self.n}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+        W, H = self.size
+        if not (MIN_SIZE[0] <= W <= MAX_SIZE[0] and MIN_SIZE[1] <= H <= MAX_SIZE[1]):
+            raise ConfigError(
+                f"--size {W}x{H} is out of range; use between {MIN_SIZE[0]}x{MIN_SIZE[1]} and "
+                f"{MAX_SIZE[0]}x{MAX_SIZE[1]} (released images are 1280x720)"
+            )
+        if self.workers < 0:
+            raise ConfigError(f"--workers must be >= 0, got {self.workers}")
+
+    def to_dict(self) -> dict:
+        return {"n": self.n, "seed": self.seed, "size": list(self.size),
+                "defects": self.defects, "workers": self.workers}
+
+
+@dataclass
+class Item:
+    """One planned record: where its image goes, how it is made, and its annotation.
+
+    ``actions``/``reasons`` are the values written to the JSON (after planted defects);
+    ``op`` says how the file is made (``scene``: rendered; ``exact_bytes``/``exact_pixels``/a
+    near kind: a copy of the scene rendered with ``render_seed``; ``zero_bytes``, ``truncated``,
+    ``not_an_image``, ``wrong_size``; ``missing``: no file).
+    """
+
+    split: str
+    file_name: str
+    video: str
+    scene: Scene
+    render_seed: int
+    actions: list[int]
+    reasons: list[int]
+    cat_len: int = 0  # 0 = not chosen yet; 3 (invalid), 4 or 5
+    confuse: int = 0
+    op: str = "scene"
+    params: dict = field(default_factory=dict)
+    in_images: bool = True
+    in_reasons: bool = True
+    repeat: bool = False  # the image entry is written twice
+    role: str = "clean"
+
+    @property
+    def key(self) -> dict:
+        return {"split": self.split, "file_name": self.file_name}
+
+
+@dataclass
+class Plan:
+    """Everything :func:`generate` writes, decided before any pixel is drawn."""
+
+    config: SynthConfig
+    items: list[Item]
+    truth: dict
+    order: dict[str, list[int]]  # split -> item indices in JSON image order
+
+
+# ----------------------------------------------------------------------------- planning
+
+
+def _seed(*keys: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
+
+
+def defect_counts(n: int, defects: bool = True) -> dict[str, int]:
+    """How many of each planted kind a dataset of ``n`` images gets (see :data:`DEFECT_RATES`)."""
+    out = {}
+    for kind, rate in DEFECT_RATES.items():
+        if not defects:
+            out[kind] = 0
+            continue
+        k = round(rate * n) if rate else (1 if n >= 20 else 0)
+        if n >= MIN_N_ALL_KINDS:
+            k = max(1, k)
+        out[kind] = int(k)
+    return out
+
+
+def _flip_one(actions: list[int], reasons: list[int], rng: np.random.Generator,
+              group: str = "any") -> tuple[int, int]:
+    """Flip one label in place, keeping both vectors non-empty; return (label index, old value)."""
+    cand = list(range(len(LABEL_CODES)))
+    if group == "action":
+        cand = cand[:N_ACTIONS]
+    elif group == "reason":
+        cand = cand[N_ACTIONS:]
+    for j in rng.permutation(cand):
+        j = int(j)
+        vec, k = (actions, j) if j < N_ACTIONS else (reasons, j - N_ACTIONS)
+        if vec[k] == 1 and sum(vec) <= 1:
+            continue
+        old = vec[k]
+        vec[k] = 1 - old
+        return j, old
+    raise AssertionError("unreachable: a 25-label vector always has a flippable label")
+
+
+def plan(n: int, seed: int = 0, size: tuple[int, int] = (1280, 720),
+         defects: bool = True) -> Plan:
+    """Decide every record, scene, file and defect of a synthetic dataset (no I/O).
+
+    Raises:
+        ConfigError: ``n`` is too small for the requested defects, or options are out of range.
+    """
+    cfg = SynthConfig(n=n, seed=seed, size=tuple(size), defects=defects)  # type: ignore[arg-type]
+    cfg.validate()
+    rng = np.random.default_rng([seed, 0])
+    c = defect_counts(n, defects)
+    n_copies = c["exact_bytes"] + c["exact_pixels"] + c["near"]
+    n_single_needed = n_copies + sum(c[k] for k in DEFECT_RATES if k not in (
+        "exact_bytes", "exact_pixels", "near", "hard_negative_pairs", "shared_videos")) + \
+        2 * c["hard_negative_pairs"]
+    n_base = n - n_copies
+    if n_base < 1 or (defects and n_single_needed > n_base):
+        raise ConfigError(f"--n {n} is too small for the planted defects; use --n 200 or more, "
+                          "or --no-defects")
+
+    used: set[str] = set()
+
+    def new_video_id() -> str:
+        while True:
+            a, b = rng.integers(0, 2**32, size=2, dtype=np.uint64)
+            vid = f"{int(a):08x}-{int(b):08x}"
+            if vid not in used:
+                used.add(vid)
+                return vid
+
+    # --- source videos and their split
+    videos: list[list] = []  # [video id, frame count, split]
+    total = 0
+    while total < n_base:
+        m = 1 if rng.random() >= MULTI_FRAME_SHARE else int(rng.integers(2, 5))
+        if not videos and n_base >= 50:
+            m = 3  # at least one multi-frame video in any non-tiny dataset
+        m = min(m, n_base - total)
+        videos.append([new_video_id(), m, ""])
+        total += m
+    fracs = np.cumsum([SPLIT_SIZES[s] for s in SPLITS]) / sum(SPLIT_SIZES.values())
+    done = 0
+    for vi in rng.permutation(len(videos)):
+        v = videos[int(vi)]
+        where = done / n_base
+        v[2] = SPLITS[int(np.searchsorted(fracs, where, side="right"))]
+        done += v[1]
+
+    items: list[Item] = []
+    video_items: dict[str, list[int]] = {}
+    for vi, (vid, m, split) in enumerate(videos):
+        srng = np.random.default_rng([seed, 1, vi])
+        scene = random_scene(srng)
+        idxs = []
+        for k in range(m):
+            if k:
+                scene = nudge(scene, srng)
+            fn = f"{vid}.jpg" if m == 1 else f"{vid}_{k}.jpg"
+            a, r = scene_labels(scene)
+            idxs.append(len(items))
+            items.append(Item(split, fn, vid, scene, _seed(seed, 2, len(items)), a, r))
+        video_items[vid] = idxs
+
+    shared: list[dict] = []
+    multi = [vid for vid, m, _ in videos if m >= 2]
+    for j in rng.permutation(len(multi))[: c["shared_videos"]]:
+        vid = multi[int(j)]
+        last = items[video_items[vid][-1]]
+        first = items[video_items[vid][0]]
+        last.split = "test" if first.split == "train" else "train"
+        shared.append({
+            "source_video_id": vid,
+            "splits": sorted({items[i].split for i in video_items[vid]}, key=SPLITS.index),
+            "files": [items[i].key for i in video_items[vid]],
+        })
+
+    # --- pick clean single-frame records for every planted kind (disjoint)
+    pool = [i for i in rng.permutation(len(items)).tolist()
+            if len(video_items[items[i].video]) == 1]
+
+    def pop(split: str | None = None) -> Item:
+        for j, i in enumerate(pool):
+            if split is None or items[i].split == split:
+                return items[pool.pop(j)]
+        raise ConfigError(f"--n {n} is too small for the planted defects; use --n 200 or more")
+
+    truth_defects: list[dict] = []
+
+    def defect(it: Item, code: Issue, kind: str, detail: str, of: Item | None = None) -> None:
+        truth_defects.append({"code": code.value, **it.key, "kind": kind, "detail": detail,
+                              "of": of.key if of is not None else None})
+
+    hard_negatives = []
+    for _ in range(c["hard_negative_pairs"]):
+        a = pop()
+        b = pop(a.split)
+        b.scene = vary_foreground(a.scene, np.random.default_rng([seed, 3, len(hard_negatives)]))
+        b.actions, b.reasons = scene_labels(b.scene)
+        a.role = b.role = "hard_negative"
+        hard_negatives.append({"a": a.key, "b": b.key})
+
+    ambiguous = []
+    whys = {"dark": "very dark frame: nothing ahead can be seen",
+            "fog": "dense fog: lights, lanes and objects are washed out",
+            "occluded": "windscreen occluded: most of the view is covered"}
+    for _ in range(c["ambiguous"]):
+        it = pop()
+        occ = OCCLUSIONS[1 + int(rng.integers(len(OCCLUSIONS) - 1))]
+        it.scene = replace(it.scene, occlusion=occ)
+        it.role = "ambiguous"
+        ambiguous.append({**it.key, "why": whys[occ]})
+
+    flipped = []
+    for _ in range(c["flipped"]):
+        it = pop()
+        j, old = _flip_one(it.actions, it.reasons, rng)
+        it.role = "flipped"
+        flipped.append({**it.key, "label": LABEL_CODES[j], "true": int(old)})
+
+    for _ in range(c["empty_actions"]):
+        it = pop()
+        it.actions = [0] * len(it.actions)
+        defect(it, Issue.EMPTY_ACTIONS, "empty_actions", "category[:4] is all 0")
+    for _ in range(c["empty_reasons"]):
+        it = pop()
+        it.reasons = [0] * len(it.reasons)
+        defect(it, Issue.EMPTY_REASONS, "empty_reasons", "reason is all 0")
+    for _ in range(c["empty_both"]):
+        it = pop()
+        it.actions, it.reasons = [0] * len(it.actions), [0] * len(it.reasons)
+        defect(it, Issue.EMPTY_ACTIONS, "empty_both", "category[:4] and reason are all 0")
+        defect(it, Issue.EMPTY_REASONS, "empty_both", "category[:4] and reason are all 0")
+    for _ in range(c["confuse"]):
+        it = pop()
+        it.cat_len, it.confuse = 5, 1
+        defect(it, Issue.CONFUSE, "confuse", "category[4] (confuse) is 1")
+    for _ in range(c["missing_reasons"]):
+        it = pop()
+        it.in_reasons = False
+        defect(it, Issue.MISSING_REASONS, "no_reason_row", "the reasons file has no row for it")
+    for _ in range(c["orphan_reasons"]):
+        it = pop()
+        it.in_images, it.op = False, "missing"
+        defect(it, Issue.ORPHAN_REASONS, "reason_without_image",
+               "a reason row whose file_name has no image entry and no file")
+    for _ in range(c["invalid_annotation"]):
+        it = pop()
+        it.cat_len = 3
+        defect(it, Issue.INVALID_ANNOTATION, "category_3_entries", "category has 3 entries")
+    for _ in range(c["duplicate_record"]):
+        it = pop()
+        it.repeat = True
+        defect(it, Issue.DUPLICATE_RECORD, "repeated_image_entry",
+               "the image entry appears twice in images (second one at the end)")
+    for _ in range(c["missing_image"]):
+        it = pop()
+        it.op = "missing"
+        defect(it, Issue.MISSING_IMAGE, "missing_file", "listed in the JSON, no file in data/")
+    for op, detail in (("zero_bytes", "the file has 0 bytes"),
+                       ("truncated", "the JPEG is cut after 55 % of its bytes"),
+                       ("not_an_image", "an HTML page saved as .jpg")):
+        for _ in range(c[op]):
+            it = pop()
+            it.op = op
+            defect(it, Issue.CORRUPT_IMAGE, op, detail)
+    small = (max(MIN_SIZE[0] // 2, cfg.size[0] // 2), max(MIN_SIZE[1] // 2, cfg.size[1] // 2))
+    for _ in range(c["wrong_size"]):
+        it = pop()
+        it.op, it.params = "wrong_size", {"size": list(small)}
+        defect(it, Issue.BAD_SIZE, "wrong_size", f"{small[0]}x{small[1]} instead of "
+               f"{cfg.size[0]}x{cfg.size[1]}")
+
+    # --- duplicate copies: new records (their own file names) of clean originals
+    def copy_of(orig: Item, op: str, split: str, params: dict) -> Item:
+        vid = new_video_id()
+        it = Item(split, f"{vid}.jpg", vid, orig.scene, orig.render_seed, list(orig.actions),
+                  list(orig.reasons), op=op, params=params, role="copy")
+        items.append(it)
+        return it
+
+    def other_split(split: str) -> str:
+        return "test" if split == "train" else "train"
+
+    for j in range(c["exact_bytes"]):
+        orig = pop()
+        orig.role = "original"
+        cross = j % 4 == 3
+        it = copy_of(orig, "exact_bytes", other_split(orig.split) if cross else orig.split, {})
+        defect(it, Issue.EXACT_DUPLICATE, "exact_bytes", "a byte copy under another name", orig)
+        if cross:
+            defect(it, Issue.CROSS_SPLIT_DUPLICATE, "exact_bytes",
+                   f"byte copy of a {orig.split} image placed in {it.split}", orig)
+    for _ in range(c["exact_pixels"]):
+        orig = pop()
+        orig.role = "original"
+        it = copy_of(orig, "exact_pixels", orig.split, {})
+        defect(it, Issue.EXACT_DUPLICATE, "exact_pixels",
+               "the same JPEG with a COM segment added: same pixels, other bytes", orig)
+    for j in range(c["near"]):
+        orig = pop()
+        orig.role = "original"
+        kind = PERTURB_KINDS[j % len(PERTURB_KINDS)]
+        params = perturb_params(kind, np.random.default_rng([seed, 4, j]), cfg.size)
+        cross, conflict = j % 3 == 1, j % 4 == 2
+        it = copy_of(orig, kind, other_split(orig.split) if cross else orig.split, params)
+        defect(it, Issue.NEAR_DUPLICATE, kind, f"{kind} {params}", orig)
+        if cross:
+            defect(it, Issue.CROSS_SPLIT_DUPLICATE, kind,
+                   f"near duplicate of a {orig.split} image placed in {it.split}", orig)
+        if conflict:
+            ja, _ = _flip_one(it.actions, it.reasons, rng, "action")
+            jr, _ = _flip_one(it.actions, it.reasons, rng, "reason")
+            defect(it, Issue.LABEL_CONFLICT, kind,
+                   f"labels differ from the original's in {LABEL_CODES[ja]} and "
+                   f"{LABEL_CODES[jr]}", orig)
+
+    for it in items:
+        if it.cat_len == 0:
+            it.cat_len = 5 if rng.random() < FIVE_ENTRY_SHARE else 4
+
+    order = {s: [] for s in SPLITS}
+    for i in rng.permutation(len(items)).tolist():
+        order[items[i].split].append(i)
+
+    key = {s: k for k, s in enumerate(SPLITS)}
+    truth_defects.sort(key=lambda d: (d["code"], key[d["split"]], d["file_name"]))
+    truth = {
+        "seed": seed,
+        "n": n,
+        "size": list(cfg.size),
+        "defects": truth_defects,
+        "flipped_labels": flipped,
+        "ambiguous": ambiguous,
+        "hard_negatives": hard_negatives,
+        "shared_videos": shared,
+    }
+    return Plan(config=cfg, items=items, truth=truth, order=order)
+
+
+# ----------------------------------------------------------------------------- annotations
+
+
+def split_json(p: Plan, split: str) -> tuple[list[dict], list[dict], list[dict]]:
+    """The raw ``images``, ``annotations`` and (shuffled) reason rows of one split."""
+    images, anns, reasons = [], [], []
+    repeats = []
+    for i in p.order[split]:
+        it = p.items[i]
+        if it.in_images:
+            iid = len(images)
+            cat = list(it.actions)
+            if it.cat_len == 5:
+                cat.append(it.confuse)
+            elif it.cat_len == 3:
+                cat = cat[:3]
+            images.append({"id": iid, "file_name": it.file_name})
+            anns.append({"id": iid, "category": cat})
+            if it.repeat:
+                repeats.append((it.file_name, cat))
+        if it.in_reasons:
+            reasons.append({"reason": list(it.reasons), "file_name": it.file_name})
+    for fn, cat in repeats:
+        iid = len(images)
+        images.append({"id": iid, "file_name": fn})
+        anns.append({"id": iid, "category": list(cat)})
+    perm = np.random.default_rng([p.config.seed, 5, SPLITS.index(split)]).permutation(len(reasons))
+    return images, anns, [reasons[int(k)] for k in perm]
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def _image_size(it: Item, size: tuple[int, int]) -> tuple[int, int]:
+    return tuple(it.params["size"]) if it.op == "wrong_size" else size  # type: ignore[return-value]
+
+
+def make_image_bytes(it: Item, size: tuple[int, int]) -> bytes | None:
+    """The bytes of ``it``'s image file (None when no file is written)."""
+    if it.op == "missing":
+        return None
+    if it.op == "zero_bytes":
+        return b""
+    if it.op == "not_an_image":
+        return _NOT_AN_IMAGE
+    img = render(it.scene, _image_size(it, size), it.render_seed)
+    if it.op in PERTURB_KINDS:
+        return apply_perturb(img, it.op, it.params)
+    data = encode_jpeg(img)
+    if it.op == "exact_pixels":  # COM segment right after SOI: decoders skip it
+        seg = b"\xff\xfe" + (len(_COM_TEXT) + 2).to_bytes(2, "big") + _COM_TEXT
+        return data[:2] + seg + data[2:]
+    if it.op == "truncated":
+        return data[: len(data) * 55 // 100]
+    return data  # scene, exact_bytes, wrong_size
+
+
+def item_boxes(it: Item, size: tuple[int, int]) -> list[tuple[float, float, float, float, str]]:
+    """Truth boxes of ``it``'s image in its own pixel size ([] when it cannot be decoded)."""
+    if it.op in ("missing", "zero_bytes", "not_an_image", "truncated"):
+        return []
+    own = _image_size(it, size)
+    boxes = scene_boxes(it.scene, own)
+    m = perturb_matrix(it.op, it.params, own) if it.op in PERTURB_KINDS else None
+    if m is None:
+        return boxes
+    W, H = own
+    out = []
+    for x1, y1, x2, y2, cls in boxes:
+        pts = np.float32([[x1, y1, 1], [x2, y2, 1]]) @ m.T
+        (a1, b1), (a2, b2) = pts
+        a1, a2 = max(0.0, float(a1)), min(float(W), float(a2))
+        b1, b2 = max(0.0, float(b1)), min(float(H), float(b2))
+        if a2 - a1 >= 1 and b2 - b1 >= 1:
+            out.append((round(a1, 2), round(b1, 2), round(a2, 2), round(b2, 2), cls))
+    return out
+
+
+_WORKER_DIR: Path | None = None
+_WORKER_SIZE: tuple[int, int] = (0, 0)
+
+
+def _init_worker(data_dir: str, size: tuple[int, int]) -> None:
+    global _WORKER_DIR, _WORKER_SIZE
+    import cv2
+
+    cv2.setNumThreads(1)  # one process per core; no nested thread pools
+    _WORKER_DIR, _WORKER_SIZE = Path(data_dir), size
+
+
+def _write_one(it: Item) -> int:
+    data = make_image_bytes(it, _WORKER_SIZE)
+    if data is None:
+        return 0
+    assert _WORKER_DIR is not None
+    (_WORKER_DIR / it.file_name).write_bytes(data)
+    return 1
+
+
+def _render_all(items: list[Item], data_dir: Path, size: tuple[int, int], workers: int,
+                show_progress: bool | None) -> int:
+    todo = [it for it in items if it.op != "missing"]
+    if workers == 1 or len(todo) < 8:
+        import cv2
+
+        threads = cv2.getNumThreads()
+        try:
+            _init_worker(str(data_dir), size)
+            it_results: Iterator[int] = map(_write_one, todo)
+            return sum(progress(it_results, total=len(todo), desc="synth", unit="img",
+                                enabled=show_progress))
+        finally:
+            cv2.setNumThreads(threads)  # leave the caller's OpenCV as it was
+    method = "fork" if "fork" in mp.get_all_start_methods() and sys.platform != "darwin" else None
+    ctx = mp.get_context(method)
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(data_dir), size)) as pool:
+        res = pool.imap_unordered(_write_one, todo, chunksize=8)
+        return sum(progress(res, total=len(todo), desc="synth", unit="img",
+                            enabled=show_progress))
+
+
+# ----------------------------------------------------------------------------- output folder
+
+BOXES_SCHEMA = pa.schema([
+    ("split", pa.string()),
+    ("file_name", pa.string()),
+    ("x1", pa.float32()),
+    ("y1", pa.float32()),
+    ("x2", pa.float32()),
+    ("y2", pa.float32()),
+    ("cls", pa.string()),
+    ("score", pa.float32()),
+])
+
+
+def _check_out(out: Path, force: bool) -> None:
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise OutputExistsError(f"{out} exists and is not a folder; choose another OUT")
+    if not any(out.iterdir()):
+        return
+    if not force:
+        raise OutputExistsError(
+            f"{out} exists and is not empty; pass --force to replace it or choose another OUT")
+    if not (out / "truth.json").is_file():
+        raise OutputExistsError(
+            f"{out} is not empty and is not a `bddoia synth` output (it has no truth.json); "
+            "refusing to replace it even with --force: choose an empty or new folder")
+
+
+def _install(stage: Path, out: Path) -> None:
+    """Move the finished ``stage`` folder onto ``out`` (replacing an old synth output)."""
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+        os.replace(stage, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(stage, out)
+
+
+def generate(
+    out: Path,
+    n: int,
+    seed: int = 0,
+    size: tuple[int, int] = (1280, 720),
+    defects: bool = True,
+    workers: int = 0,
+    force: bool = False,
+    show_progress: bool | None = None,
+) -> dict:
+    """Write a synthetic BDD-OIA to ``out`` (see the module docstring for what it holds).
+
+    The dataset is built in a temporary sibling folder and moved onto ``out`` at the end, so
+    ``out`` never holds a half-written dataset.
+
+    Args:
+        out: output folder; must not exist or be empty, unless ``force`` (then it must be an
+            earlier ``bddoia synth`` output, which is replaced).
+        n: number of distinct image file names over all splits.
+        seed: the same seed gives byte-identical output.
+        size: ``(W, H)`` of the images.
+        defects: plant the defects listed in truth.json (False: a clean dataset).
+        workers: processes rendering images; 0 = all cores. Does not change the output.
+        force: replace an existing synth output.
+        show_progress: progress bar on/off (default: when stderr is a terminal).
+
+    Returns:
+        A summary: ``out``, ``n``, ``seed``, ``size``, ``images`` (image entries per split),
+        ``files`` (image files written), ``reason_rows``, ``defects`` (count per issue code),
+        ``flipped_labels``, ``ambiguous``, ``hard_negatives``, ``shared_videos``, ``boxes``,
+        ``workers``, ``seconds``.
+
+    Raises:
+        OutputExistsError: ``out`` is not empty (see ``force``).
+        ConfigError: bad ``n``, ``seed``, ``size`` or ``workers``.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    cfg = SynthConfig(n=int(n), seed=int(seed), size=(int(size[0]), int(size[1])),
+                      defects=bool(defects), workers=int(workers))
+    cfg.validate()
+    _check_out(out, force)
+    p = plan(cfg.n, cfg.seed, cfg.size, cfg.defects)
+    nproc = cfg.workers or (os.cpu_count() or 1)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
+    except OSError as exc:
+        raise BddoiaError(f"{out}: cannot create the output folder ({exc.strerror}); "
+                          "check the parent folder's permissions") from exc
+    try:
+        data_dir = stage / IMAGE_DIR_NAME
+        data_dir.mkdir()
+        files = _render_all(p.items, data_dir, cfg.size, nproc, show_progress)
+        counts: dict[str, int] = {}
+        n_reasons = 0
+        for split in SPLITS:
+            images, anns, reasons = split_json(p, split)
+            write_raw_split(stage, split, images, anns, reasons)
+            counts[split] = len(images)
+            n_reasons += len(reasons)
+        rows = []
+        for split in SPLITS:
+            for i in sorted(p.order[split], key=lambda i: p.items[i].file_name):
+                it = p.items[i]
+                for x1, y1, x2, y2, cls in item_boxes(it, cfg.size):
+                    rows.append((split, it.file_name, x1, y1, x2, y2, cls, 1.0))
+        cols = list(zip(*rows, strict=True)) if rows else [[] for _ in BOXES_SCHEMA.names]
+        table = pa.table({name: pa.array(col, type=BOXES_SCHEMA.field(name).type)
+                          for name, col in zip(BOXES_SCHEMA.names, cols, strict=True)})
+        config = cfg.to_dict()
+        config.pop("workers")  # does not change the output
+        write_parquet(stage / "boxes.parquet", table,
+                      provenance("synth", config, f"seed={cfg.seed}"), BOXES_SCHEMA)
+        write_json_atomic(stage / "truth.json", p.truth)
+        _install(stage, out)
+    except OSError as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise BddoiaError(f"{out}: writing the dataset failed ({exc.strerror or exc}); check "
+                          "free disk space and permissions, then run again") from exc
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    by_code = Counter(d["code"] for d in p.truth["defects"])
+    return {
+        "out": str(out),
+        "n": cfg.n,
+        "seed": cfg.seed,
+        "size": list(cfg.size),
+        "images": counts,
+        "files": files,
+        "reason_rows": n_reasons,
+        "defects": dict(sorted(by_code.items())),
+        "flipped_labels": len(p.truth["flipped_labels"]),
+        "ambiguous": len(p.truth["ambiguous"]),
+        "hard_negatives": len(p.truth["hard_negatives"]),
+        "shared_videos": len(p.truth["shared_videos"]),
+        "boxes": len(rows),
+        "workers": nproc,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
