@@ -1,0 +1,383 @@
+"""Near-duplicate search in two stages: pHash candidates, then verification on thumbnails.
+
+Stage 1, :func:`candidate_pairs`: multi-index hashing (Norouzi et al., 2012) over the 64-bit
+pHashes. The hash is cut into ``m`` chunks of 4..16 bits; if two hashes differ in at most ``r`` bits,
+some chunk differs in at most ``r // m`` bits (pigeonhole). For every chunk table and every
+probe mask of at most ``r // m`` bits, all probes of all images are looked up at once in a
+bucket-count array (vectorised numpy), so the work is ``O(N · probes)`` plus the candidates
+found, never an N×N matrix; ``m`` is chosen per run to minimise that work (:func:`chunk_plan`). Each candidate's full Hamming distance is then checked.
+
+Stage 1b, :func:`prefilter`: most candidates are merely similar dashcam frames. Each thumbnail
+is shrunk to 24×14 and replaced by its grey-level ranks; pairs whose mean rank difference is
+large are dropped in one vectorised step (brightness/contrast do not change ranks, and a 2 %
+shift or 4 % zoom moves content by half a pixel at that size). Hard negatives pass it; stage 2
+tells them apart.
+
+Stage 2, :func:`pair_score`: a pHash is global, so two frames of the same road with other cars
+or another sky can be a few bits apart. Each candidate pair is therefore compared on its
+grayscale thumbnails: ``b``'s grey levels are histogram-matched to ``a``'s (undoing brightness
+and contrast changes, clipping included), ``b`` is aligned to ``a`` over a few zoom factors
+(phase correlation gives the shift at each), both are lightly blurred and z-scored on the
+interior, and the mean absolute difference is taken per 6×6 block. A different vehicle changes a
+few blocks a lot, while re-encoding, noise, brightness or a small shift change every block a
+little, so the decision uses the *largest* block difference, not the global mean.
+
+Thresholds (:class:`NearDupConfig`) were chosen on ``bddoia synth`` data; see docs/CLEAN.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from itertools import combinations
+from math import comb
+
+import numpy as np
+
+_CHUNK_BITS = 16
+
+
+@dataclass(frozen=True)
+class NearDupConfig:
+    """Thresholds of the two stages (chosen on synthetic data, docs/CLEAN.md)."""
+
+    #: Stage 1: pHash Hamming radius for candidates. Near duplicates of the synthetic benchmark
+    #: are at most 12 bits apart (shift 2 % and zoom 4 % move the most bits).
+    hamming_radius: int = 16
+    #: Stage 2: a pair is a near duplicate when its largest block difference (mean |z_a - z_b|
+    #: over a block of z-scored thumbnails) is at most this.
+    block_threshold: float = 0.32
+    #: Stage 1b: a cheap vectorised pre-filter before the aligned comparison. Each thumbnail
+    #: is shrunk to ``coarse_size`` and replaced by its grey-level ranks (so brightness and
+    #: contrast do not matter, and a 2 % shift or 4 % zoom moves content by half a pixel);
+    #: pairs whose mean |rank difference| exceeds ``coarse_threshold`` are rejected. Near
+    #: duplicates of the synthetic calibration stay below 0.12 (shift moves ranks the most).
+    coarse_size: tuple[int, int] = (24, 14)
+    coarse_threshold: float = 0.13
+    #: Block side in thumbnail pixels (the 90×48 interior of a 96×54 thumbnail: 15×8 blocks).
+    block: int = 6
+    #: Zoom factors tried when aligning b to a (covers crops/zooms up to about 4 %); at each,
+    #: phase correlation gives the shift.
+    scales: tuple[float, ...] = (1.0, 1.02, 1.04, 1 / 1.02, 1 / 1.04)
+    #: Early reject (when deciding against a threshold): a pair scoring above this at zoom 1 is
+    #: not tried at other zooms. Near duplicates zoomed by 4 % score at most 1.12 at zoom 1
+    #: (synthetic calibration); about half of the verified candidates score above 1.6.
+    reject_unzoomed: float = 1.6
+    #: Refinement step around the best of ``scales`` (so zooms between them align too).
+    scale_step: float = 0.01
+    #: Border (thumbnail pixels) left out of the comparison, where a shift brings in new content.
+    margin: int = 3
+    #: Gaussian blur (thumbnail pixels) applied to both thumbnails before the block difference.
+    blur_sigma: float = 1.0
+
+
+# ----------------------------------------------------------------------------- stage 1
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Element-wise Hamming distance of two ``uint64`` arrays."""
+    return np.bitwise_count(np.bitwise_xor(a, b)).astype(np.int64)
+
+
+def _masks(bits: int, k: int) -> np.ndarray:
+    """All ``bits``-bit masks with at most ``k`` bits set (uint64)."""
+    out = [0]
+    for j in range(1, min(k, bits) + 1):
+        out += [sum(1 << i for i in c) for c in combinations(range(bits), j)]
+    return np.array(out, dtype=np.uint64)
+
+
+def _n_masks(bits: int, k: int) -> int:
+    return sum(comb(bits, j) for j in range(min(k, bits) + 1))
+
+
+def chunk_plan(n: int, radius: int) -> list[int]:
+    """Chunk widths (summing to 64) that minimise the estimated lookup work for ``n`` hashes.
+
+    With ``m`` chunks each probe table gets ``C(w, <= radius // m)`` masks and a lookup returns
+    about ``n / 2**w`` entries; chunk widths stay <= 16 bits so a table is a plain array.
+    """
+    best: tuple[float, list[int]] | None = None
+    for m in range(4, 17):
+        widths = [64 // m + (1 if t < 64 % m else 0) for t in range(m)]
+        k = radius // m
+        cost = sum(_n_masks(w, k) * (1.0 + n / 2**w) for w in widths)
+        if best is None or cost < best[0]:
+            best = (cost, widths)
+    assert best is not None
+    return best[1]
+
+
+def candidate_pairs(hashes: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index pairs ``(i, j)``, ``i < j``, whose 64-bit hashes differ in at most ``radius`` bits.
+
+    Args:
+        hashes: ``(N,)`` uint64.
+        radius: Hamming radius, 0..63.
+
+    Returns:
+        ``(i, j, distance)`` int64 arrays, sorted by ``(i, j)``, each pair once.
+    """
+    h = np.ascontiguousarray(hashes, dtype=np.uint64)
+    n = len(h)
+    empty = np.zeros(0, dtype=np.int64)
+    if n < 2:
+        return empty, empty, empty
+    widths = chunk_plan(n, radius)
+    k = radius // len(widths)  # pigeonhole: some chunk differs in at most k bits
+    found: list[np.ndarray] = []
+    idx = np.arange(n, dtype=np.int64)
+    offset = 0
+    for w in widths:
+        keys = ((h >> np.uint64(offset)) & np.uint64((1 << w) - 1)).astype(np.int64)
+        offset += w
+        order = np.argsort(keys, kind="stable")
+        counts = np.bincount(keys, minlength=1 << w)
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        for mask in _masks(w, k).astype(np.int64):
+            q = keys ^ mask
+            cnt = counts[q]
+            tot = int(cnt.sum())
+            if tot == 0:
+                continue
+            qi = np.repeat(idx, cnt)
+            # positions starts[q_i] .. starts[q_i] + cnt_i - 1 for each query i, flattened
+            first = np.repeat(starts[q] - (np.cumsum(cnt) - cnt), cnt)
+            qj = order[first + np.arange(tot, dtype=np.int64)]
+            keep = qi < qj
+            qi, qj = qi[keep], qj[keep]
+            keep = hamming(h[qi], h[qj]) <= radius  # filter now: most bucket hits are far
+            found.append(qi[keep] * n + qj[keep])
+    if not found:
+        return empty, empty, empty
+    code = np.unique(np.concatenate(found))  # dedupe pairs found by several chunks/masks
+    ii, jj = code // n, code % n
+    return ii, jj, hamming(h[ii], h[jj])
+
+
+# ----------------------------------------------------------------------------- stage 2
+
+
+def _zscore(x: np.ndarray) -> np.ndarray:
+    s = float(x.std())
+    return (x - float(x.mean())) / (s if s > 1e-6 else 1.0)
+
+
+_WINDOWS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _window(shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if shape not in _WINDOWS:
+        _WINDOWS[shape] = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
+    return _WINDOWS[shape]
+
+
+def match_histogram(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``b`` (uint8 grey) with each grey level replaced by ``a``'s level at the same quantile.
+
+    Brightness and contrast changes are monotone, also where they clip highlights, so matching
+    the histograms undoes them; a different vehicle or sky is not monotone and stays visible.
+    Uses the mid-point of each level's cumulative share (ties stay ties), O(pixels + 256).
+
+    Returns:
+        float32 array of ``b``'s shape.
+    """
+    levels = np.arange(256, dtype=np.float64)
+    ha = np.bincount(np.asarray(a, np.uint8).ravel(), minlength=256).astype(np.float64)
+    hb = np.bincount(np.asarray(b, np.uint8).ravel(), minlength=256).astype(np.float64)
+    mid_a = (np.cumsum(ha) - ha / 2) / ha.sum()
+    mid_b = (np.cumsum(hb) - hb / 2) / hb.sum()
+    present = ha > 0
+    lut = np.interp(mid_b, mid_a[present], levels[present]).astype(np.float32)
+    return lut[np.asarray(b, np.uint8)]
+
+
+def block_scores(a: np.ndarray, b: np.ndarray, block: int, margin: int) -> np.ndarray:
+    """Mean |z(a) - z(b)| per ``block``×``block`` tile of the interior (``margin`` cut off)."""
+    import cv2
+
+    h, w = a.shape
+    ia = a[margin : h - margin, margin : w - margin]
+    ib = b[margin : h - margin, margin : w - margin]
+    diff = np.abs(_zscore(ia) - _zscore(ib)).astype(np.float32)
+    bh, bw = diff.shape[0] // block, diff.shape[1] // block
+    if bh == 0 or bw == 0:
+        return np.array([float(diff.mean())])
+    if diff.shape == (bh * block, bw * block):  # exact tiling: area resize = block means
+        return cv2.resize(diff, (bw, bh), interpolation=cv2.INTER_AREA).ravel().astype(np.float64)
+    # blocks tile the interior from its top-left; a partial last row/column joins its neighbour
+    ys = np.linspace(0, diff.shape[0], bh + 1).astype(int)
+    xs = np.linspace(0, diff.shape[1], bw + 1).astype(int)
+    sums = np.add.reduceat(np.add.reduceat(diff, ys[:-1], axis=0), xs[:-1], axis=1)
+    areas = np.outer(np.diff(ys), np.diff(xs))
+    return (sums / areas).ravel()
+
+
+def pair_score(
+    a: np.ndarray,
+    b: np.ndarray,
+    cfg: NearDupConfig | None = None,
+    stop_below: float | None = None,
+) -> float:
+    """Largest block difference between thumbnails ``a`` and ``b`` after the best alignment.
+
+    ``a``, ``b``: ``(H, W)`` uint8 or float thumbnails of the same shape. Lower is more alike;
+    identical images give 0. Zoom is searched coarse to fine: ``cfg.scales``, then
+    ``± cfg.scale_step`` around the best of them. With ``stop_below``, the search stops at the
+    first alignment scoring at most that (enough to decide; the result is then an upper bound).
+    """
+    import cv2
+
+    cfg = cfg or NearDupConfig()
+    fa = np.asarray(a, np.float32)
+    fb = match_histogram(b, a)
+    fa_cmp = cv2.GaussianBlur(fa, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else fa
+    tried: dict[float, float] = {}
+
+    h, w = fa.shape
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    win = _window(fa.shape)
+
+    def at(s: float) -> float:
+        key = round(s, 6)
+        if key not in tried:
+            zoom = np.array([[s, 0, (1 - s) * cx], [0, s, (1 - s) * cy]], np.float32)
+            zb = fb if s == 1.0 else cv2.warpAffine(fb, zoom, (w, h), flags=cv2.INTER_LINEAR,
+                                                    borderMode=cv2.BORDER_REFLECT)
+            (dx, dy), _ = cv2.phaseCorrelate(fa, zb, win)
+            # b shifted by (dx, dy) matches a; undo it (larger shifts are not near duplicates)
+            if abs(dx) > cfg.margin * 2 or abs(dy) > cfg.margin * 2:
+                dx, dy = 0.0, 0.0
+            # zoom and shift in one warp from the original b
+            mat = np.array([[s, 0, (1 - s) * cx - dx], [0, s, (1 - s) * cy - dy]], np.float32)
+            aligned = cv2.warpAffine(fb, mat, (w, h), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REFLECT)
+            if cfg.blur_sigma > 0:
+                # a light blur makes the score insensitive to sub-pixel misalignment of sharp
+                # edges (lane lines); a vehicle several pixels wide still changes its blocks
+                aligned = cv2.GaussianBlur(aligned, (0, 0), cfg.blur_sigma)
+            tried[key] = float(block_scores(fa_cmp, aligned, cfg.block, cfg.margin).max())
+        return tried[key]
+
+    for s in cfg.scales:
+        if stop_below is not None and at(s) <= stop_below:
+            return tried[round(s, 6)]
+        if stop_below is not None and s == 1.0 and tried[1.0] > cfg.reject_unzoomed:
+            return tried[1.0]  # too different for any zoom within 4 % to fix
+    best_s = min(cfg.scales, key=at)
+    best = tried[round(best_s, 6)]
+    if stop_below is not None and best > 1.5 * stop_below:
+        return best  # a ±1 % zoom refinement cannot bring it under the threshold
+    if best > 0 and cfg.scale_step > 0:
+        for s in (best_s * (1 + cfg.scale_step), best_s / (1 + cfg.scale_step)):
+            if stop_below is not None and at(s) <= stop_below:
+                break
+            at(s)
+    return min(tried.values())
+
+
+def _verify_chunk(args: tuple[list[tuple[bytes, bytes]], tuple[int, int], NearDupConfig,
+                                float | None]) -> list[float]:
+    pairs, shape, cfg, stop = args
+    return [
+        pair_score(np.frombuffer(a, np.uint8).reshape(shape), np.frombuffer(b, np.uint8).reshape(shape),
+                   cfg, stop)
+        for a, b in pairs
+    ]
+
+
+def coarse_signatures(thumbs: Sequence[np.ndarray], cfg: NearDupConfig | None = None) -> np.ndarray:
+    """``(N, w*h)`` float32 rank signatures of the thumbnails (values in [0, 1))."""
+    import cv2
+
+    cfg = cfg or NearDupConfig()
+    n = cfg.coarse_size[0] * cfg.coarse_size[1]
+    out = np.empty((len(thumbs), n), dtype=np.float32)
+    for k, t in enumerate(thumbs):
+        small = cv2.resize(t, cfg.coarse_size, interpolation=cv2.INTER_AREA).ravel()
+        out[k] = np.argsort(np.argsort(small, kind="stable"), kind="stable") / n
+    return out
+
+
+def coarse_distances(sig: np.ndarray, ii: np.ndarray, jj: np.ndarray, batch: int = 16384) -> np.ndarray:
+    """Mean |rank difference| of each pair (vectorised in batches to bound memory)."""
+    out = np.empty(len(ii), dtype=np.float64)
+    for k in range(0, len(ii), batch):
+        a, b = sig[ii[k : k + batch]], sig[jj[k : k + batch]]
+        out[k : k + batch] = np.abs(a - b).mean(axis=1)
+    return out
+
+
+def verify_pairs(
+    thumbs: Sequence[np.ndarray],
+    ii: np.ndarray,
+    jj: np.ndarray,
+    cfg: NearDupConfig | None = None,
+    workers: int = 1,
+    stop_below: float | None = None,
+    chunk: int = 128,
+) -> np.ndarray:
+    """``pair_score`` of each candidate pair ``(thumbs[ii[k]], thumbs[jj[k]])`` (float64).
+
+    ``workers`` > 1 (0 = all cores) scores chunks of pairs in a process pool when there are
+    enough pairs to pay for it; the result does not depend on ``workers``.
+    """
+    import os
+
+    cfg = cfg or NearDupConfig()
+    pairs = list(zip(ii.tolist(), jj.tolist(), strict=True))
+    n = workers or os.cpu_count() or 1
+    if n <= 1 or len(pairs) < 4 * chunk:
+        return np.array([pair_score(thumbs[i], thumbs[j], cfg, stop_below) for i, j in pairs],
+                        dtype=np.float64)
+    from bddoia_tools.imaging import _pool_context
+
+    shape = tuple(thumbs[pairs[0][0]].shape)
+    out: list[float] = []
+    per_round = chunk * n * 8  # pairs in flight at once: bounds the memory of pickled thumbs
+    with _pool_context().Pool(n) as pool:
+        for r in range(0, len(pairs), per_round):
+            part = pairs[r : r + per_round]
+            tasks = [
+                ([(thumbs[i].tobytes(), thumbs[j].tobytes()) for i, j in part[k : k + chunk]],
+                 shape, cfg, stop_below)
+                for k in range(0, len(part), chunk)
+            ]
+            out += [x for res in pool.map(_verify_chunk, tasks) for x in res]
+    return np.array(out, dtype=np.float64)
+
+
+def prefilter(
+    thumbs: Sequence[np.ndarray],
+    ii: np.ndarray,
+    jj: np.ndarray,
+    d: np.ndarray,
+    cfg: NearDupConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate pairs that pass the coarse rank-signature test (stage 1b)."""
+    cfg = cfg or NearDupConfig()
+    if len(ii) == 0:
+        return ii, jj, d
+    ok = coarse_distances(coarse_signatures(thumbs, cfg), ii, jj) <= cfg.coarse_threshold
+    return ii[ok], jj[ok], d[ok]
+
+
+def find_near_duplicates(
+    hashes: np.ndarray,
+    thumbs: Sequence[np.ndarray],
+    cfg: NearDupConfig | None = None,
+    workers: int = 1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Both stages: candidates within ``cfg.hamming_radius``, kept where verified.
+
+    Returns:
+        ``(i, j, hamming_distance, score)`` of the verified pairs, ``i < j``, sorted.
+    """
+    cfg = cfg or NearDupConfig()
+    ii, jj, d = candidate_pairs(hashes, cfg.hamming_radius)
+    ii, jj, d = prefilter(thumbs, ii, jj, d, cfg)
+    scores = verify_pairs(thumbs, ii, jj, cfg, workers=workers)
+    ok = scores <= cfg.block_threshold
+    return ii[ok], jj[ok], d[ok], scores[ok]

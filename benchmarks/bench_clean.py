@@ -1,0 +1,335 @@
+"""Duplicate finding: bddoia vs imagededup PHash vs cleanvision, on one folder, in one script.
+
+Builds (or takes) a flat folder of JPEGs with known truth, made with the synthetic renderer
+(``bddoia_tools.synth_render``):
+
+- base scenes (distinct places);
+- exact copies (same bytes) of some bases;
+- near duplicates of some bases, one per kind: JPEG quality 35-45, brightness and contrast
+  ±8-15 %, shift 1-2 % of the width, zoom 2-4 %, Gaussian noise (``synth_render.perturb``);
+- hard negatives: the same road and background with other vehicles/people and sky
+  (``synth_render.vary_foreground``), which must NOT be flagged.
+
+Each tool runs in its own subprocess (so peak RSS is its own: the sum over the tool's process
+tree, polled with psutil) on the same folder and the same cores, and prints::
+
+    tool | images/s | peak RSS | exact recall | near recall | hard-negative false flags
+
+A pair counts as found when the tool puts both images in one duplicate group (connected
+components of the pairs it reports), as a user removing duplicates would.
+
+Needs the ``bench`` extra (``pip install -e .[bench]``: imagededup, cleanvision, psutil).
+
+Example:
+    python benchmarks/bench_clean.py --calibrate 80 --size 1280x720
+    python benchmarks/bench_clean.py --n-base 400 --size 1280x720 --folder /tmp/bench_imgs
+    python benchmarks/bench_clean.py --folder /tmp/bench_imgs --tools bddoia,imagededup
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+TOOLS = ("bddoia", "imagededup", "cleanvision")
+TRUTH = "bench_truth.json"
+
+
+# ----------------------------------------------------------------------------- the folder
+
+
+def build_folder(folder: Path, n_base: int, size: tuple[int, int], seed: int = 0,
+                 near_frac: float = 0.5, exact_frac: float = 0.1, hard_frac: float = 0.3) -> dict:
+    """Render the benchmark folder and its truth (``bench_truth.json`` beside the images)."""
+    import numpy as np
+
+    from bddoia_tools import synth_render as sr
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    truth: dict = {"size": list(size), "n_base": n_base, "exact": [], "near": [], "hard": []}
+    k_near = 0
+    for b in range(n_base):
+        scene = sr.random_scene(rng)
+        img = sr.render(scene, size, rng_seed=b)
+        base = f"b{b:05d}.jpg"
+        data = sr.encode_jpeg(img)
+        (folder / base).write_bytes(data)
+        if rng.random() < exact_frac:
+            name = f"b{b:05d}_copy.jpg"
+            (folder / name).write_bytes(data)
+            truth["exact"].append([base, name])
+        if rng.random() < near_frac:
+            kind = sr.PERTURB_KINDS[k_near % len(sr.PERTURB_KINDS)]
+            k_near += 1
+            name = f"b{b:05d}_{kind}.jpg"
+            (folder / name).write_bytes(sr.perturb(img, kind, rng))
+            truth["near"].append([base, name, kind])
+        if rng.random() < hard_frac:
+            other = sr.vary_foreground(scene, rng)
+            name = f"b{b:05d}_other.jpg"
+            (folder / name).write_bytes(sr.encode_jpeg(sr.render(other, size, rng_seed=10**6 + b)))
+            truth["hard"].append([base, name])
+    truth["n_images"] = sum(1 for p in folder.iterdir() if p.suffix == ".jpg")
+    (folder / TRUTH).write_text(json.dumps(truth, indent=1))
+    return truth
+
+
+# ----------------------------------------------------------------------------- the tools
+
+
+def _images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+
+
+def run_bddoia(folder: Path, workers: int) -> list[list[str]]:
+    from bddoia_tools.clean import find_image_duplicates
+
+    pairs = find_image_duplicates(_images(folder), workers=workers, show_progress=False)
+    return [[Path(a).name, Path(b).name] for a, b in zip(pairs["a"], pairs["b"], strict=True)]
+
+
+def run_imagededup(folder: Path, workers: int) -> list[list[str]]:
+    from imagededup.methods import PHash
+
+    ph = PHash(verbose=False)
+    enc = ph.encode_images(image_dir=str(folder), num_enc_workers=workers)
+    dups = ph.find_duplicates(encoding_map=enc, num_dist_workers=workers)  # default threshold 10
+    return [[a, b] for a, bs in dups.items() for b in bs]
+
+
+def run_cleanvision(folder: Path, workers: int) -> list[list[str]]:
+    from cleanvision import Imagelab
+
+    lab = Imagelab(data_path=str(folder), verbose=False)
+    lab.find_issues({"exact_duplicates": {}, "near_duplicates": {}}, n_jobs=workers, verbose=False)
+    out = []
+    for key in ("exact_duplicates", "near_duplicates"):
+        for s in lab.info[key]["sets"]:
+            names = sorted(Path(p).name for p in s)
+            out += [[names[0], n] for n in names[1:]]
+    return out
+
+
+RUNNERS = {"bddoia": run_bddoia, "imagededup": run_imagededup, "cleanvision": run_cleanvision}
+
+
+def _child(tool: str, folder: Path, workers: int, out: Path) -> None:
+    t0 = time.perf_counter()
+    pairs = RUNNERS[tool](folder, workers)
+    dt = time.perf_counter() - t0
+    out.write_text(json.dumps({"seconds": dt, "pairs": pairs}))
+
+
+def _tree_rss(proc) -> int:
+    import psutil
+
+    total = 0
+    try:
+        procs = [proc, *proc.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0
+    for p in procs:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            total += p.memory_info().rss
+    return total
+
+
+def measure(tool: str, folder: Path, workers: int) -> dict:
+    """Run one tool in a subprocess; return its time, peak tree RSS and pairs."""
+    import psutil
+
+    with tempfile.TemporaryDirectory() as td:
+        res_path = Path(td) / "res.json"
+        cmd = [sys.executable, __file__, "--child", tool, "--folder", str(folder),
+               "--workers", str(workers), "--result", str(res_path)]
+        proc = psutil.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        peak = 0
+        while proc.poll() is None:
+            peak = max(peak, _tree_rss(proc))
+            time.sleep(0.05)
+        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        if proc.returncode != 0:
+            return {"tool": tool, "error": err.strip().splitlines()[-1:] or ["failed"]}
+        res = json.loads(res_path.read_text())
+    res["peak_rss"] = peak
+    res["tool"] = tool
+    return res
+
+
+def score(truth: dict, pairs: list[list[str]]) -> dict:
+    """Recall of exact and near pairs, false flags of hard negatives, by duplicate groups."""
+    parent: dict[str, str] = {}
+
+    def find(x: str) -> str:
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in pairs:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+
+    def together(a: str, b: str) -> bool:
+        return find(a) == find(b)
+
+    exact = [together(a, b) for a, b in truth["exact"]]
+    near = [together(a, b) for a, b, _ in truth["near"]]
+    by_kind: dict[str, list[bool]] = defaultdict(list)
+    for (_a, _b, kind), ok in zip(truth["near"], near, strict=True):
+        by_kind[kind].append(ok)
+    hard = [together(a, b) for a, b in truth["hard"]]
+    return {
+        "exact_recall": sum(exact) / max(1, len(exact)),
+        "near_recall": sum(near) / max(1, len(near)),
+        "near_by_kind": {k: sum(v) / len(v) for k, v in sorted(by_kind.items())},
+        "hard_false": sum(hard) / max(1, len(hard)),
+        "n": (len(exact), len(near), len(hard)),
+    }
+
+
+def calibrate(n_base: int, size: tuple[int, int], seed: int = 11) -> dict:
+    """Scores of the near-duplicate stages on fresh synthetic pairs (docs/CLEAN.md).
+
+    For each base scene: one near duplicate of every kind and three hard negatives. Prints, per
+    kind, the largest pHash distance, coarse rank distance and block score, the hard negatives'
+    smallest values, and recall / hard-negative false flags of the full decision.
+    """
+    import numpy as np
+
+    from bddoia_tools import imaging
+    from bddoia_tools import synth_render as sr
+    from bddoia_tools.near_dup import NearDupConfig, coarse_distances, coarse_signatures, pair_score
+
+    cfg = NearDupConfig()
+    rng = np.random.default_rng(seed)
+    rows = []  # (kind, hamming, coarse, score, decided_near)
+    for k in range(n_base):
+        scene = sr.random_scene(rng)
+        img = sr.render(scene, size, k)
+        base = imaging.probe_bytes(sr.encode_jpeg(img))
+        others = [(kind, imaging.probe_bytes(sr.perturb(img, kind, rng))) for kind in sr.PERTURB_KINDS]
+        for j in range(3):
+            other = sr.render(sr.vary_foreground(scene, rng), size, 10**6 + 7 * k + j)
+            others.append(("hard", imaging.probe_bytes(sr.encode_jpeg(other))))
+        for kind, p in others:
+            ta, tb = base.thumb_array(), p.thumb_array()
+            sig = coarse_signatures([ta, tb], cfg)
+            cd = float(coarse_distances(sig, np.array([0]), np.array([1]))[0])
+            ham = bin(base.phash ^ p.phash).count("1")
+            score = pair_score(ta, tb, cfg)
+            fast = pair_score(ta, tb, cfg, stop_below=cfg.block_threshold)
+            near = (ham <= cfg.hamming_radius and cd <= cfg.coarse_threshold
+                    and fast <= cfg.block_threshold)
+            rows.append((kind, ham, cd, score, near))
+    print(f"Calibration: {n_base} bases at {size[0]}x{size[1]}; radius {cfg.hamming_radius}, "
+          f"coarse <= {cfg.coarse_threshold}, block score <= {cfg.block_threshold}")
+    print(f"{'kind':<11} {'pairs':>5} {'max ham':>7} {'max coarse':>10} {'p99.5 score':>11} "
+          f"{'max score':>9} {'flagged':>8}")
+    out = {}
+    for kind in (*sr.PERTURB_KINDS, "near (all)", "hard"):
+        sel = [r for r in rows if (r[0] == kind or (kind == "near (all)" and r[0] != "hard"))]
+        h = np.array([r[1] for r in sel])
+        c = np.array([r[2] for r in sel])
+        sc = np.array([r[3] for r in sel])
+        flagged = float(np.mean([r[4] for r in sel]))
+        if kind == "hard":
+            print(f"{kind:<11} {len(sel):>5} {'min ' + str(h.min()):>7} {f'min {c.min():.3f}':>10} "
+                  f"{f'p1 {np.percentile(sc, 1):.3f}':>11} {f'min {sc.min():.3f}':>9} {flagged:>8.3f}")
+        else:
+            print(f"{kind:<11} {len(sel):>5} {h.max():>7} {c.max():>10.3f} "
+                  f"{np.percentile(sc, 99.5):>11.3f} {sc.max():>9.3f} {flagged:>8.3f}")
+        out[kind] = {"pairs": len(sel), "flagged": flagged, "max_hamming": int(h.max()),
+                     "min_hamming": int(h.min()), "max_coarse": float(c.max()),
+                     "min_coarse": float(c.min()), "max_score": float(sc.max()),
+                     "min_score": float(sc.min())}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--folder", type=Path, default=None,
+                    help="image folder (built here when it has no bench_truth.json)")
+    ap.add_argument("--n-base", type=int, default=1500, help="base scenes when building")
+    ap.add_argument("--size", default="1280x720", help="image size when building, WxH")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--tools", default=",".join(TOOLS))
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="interleaved rounds per tool; the median time is reported")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--calibrate", type=int, default=0, metavar="N",
+                    help="only print the threshold calibration on N fresh base scenes")
+    ap.add_argument("--child", choices=TOOLS, help=argparse.SUPPRESS)
+    ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        _child(args.child, args.folder, args.workers, args.result)
+        return 0
+    if args.calibrate:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+        calibrate(args.calibrate, (w, h))
+        return 0
+    folder = args.folder or Path(tempfile.mkdtemp(prefix="bench_clean_"))
+    if not (folder / TRUTH).is_file():
+        w, h = (int(x) for x in args.size.lower().split("x"))
+        t0 = time.perf_counter()
+        build_folder(folder, args.n_base, (w, h), args.seed)
+        print(f"built {folder} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    truth = json.loads((folder / TRUTH).read_text())
+    n = truth["n_images"]
+    print(f"folder {folder}: {n} images {truth['size'][0]}x{truth['size'][1]}; "
+          f"{len(truth['exact'])} exact pairs, {len(truth['near'])} near pairs, "
+          f"{len(truth['hard'])} hard negatives; {args.workers} workers on {os.cpu_count()} cores")
+    tools = args.tools.split(",")
+    runs: dict[str, list[dict]] = defaultdict(list)
+    for rep in range(args.repeat):  # interleaved rounds, rotated, so shared-machine load
+        order = tools[rep % len(tools):] + tools[: rep % len(tools)]  # hits every tool alike
+        for tool in order:
+            r = measure(tool, folder, args.workers)
+            if "error" in r:
+                print(f"{tool}: failed: {r['error']}")
+                continue
+            runs[tool].append(r)
+    rows = []
+    for tool in tools:
+        if not runs[tool]:
+            continue
+        rs = sorted(runs[tool], key=lambda r: r["seconds"])
+        r = dict(rs[len(rs) // 2])  # the median run (the slower middle one for an even count)
+        r["all_seconds"] = [round(x["seconds"], 1) for x in runs[tool]]
+        r["peak_rss"] = max(x["peak_rss"] for x in runs[tool])
+        r.update(score(truth, r.pop("pairs")))
+        r["images_per_s"] = n / r["seconds"]
+        rows.append(r)
+    head = (f"{'tool':<12} {'images/s':>9} {'seconds':>8} {'peak RSS':>9} {'exact rec':>9} "
+            f"{'near rec':>9} {'hard-neg FP':>11}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['tool']:<12} {r['images_per_s']:>9.1f} {r['seconds']:>8.1f} "
+              f"{r['peak_rss'] / 2**20:>7.0f}MB {r['exact_recall']:>9.3f} {r['near_recall']:>9.3f} "
+              f"{r['hard_false']:>11.3f}")
+    if args.repeat > 1:
+        print("all times (s): " + "; ".join(f"{r['tool']} {r['all_seconds']}" for r in rows))
+    print("\nnear recall by kind:")
+    for r in rows:
+        print(f"  {r['tool']:<12} " + ", ".join(f"{k} {v:.2f}" for k, v in r["near_by_kind"].items()))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Near-duplicate stages: the multi-index candidate search and the thumbnail verification."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bddoia_tools import imaging
+from bddoia_tools.near_dup import (
+    NearDupConfig,
+    block_scores,
+    candidate_pairs,
+    chunk_plan,
+    coarse_distances,
+    coarse_signatures,
+    find_near_duplicates,
+    hamming,
+    match_histogram,
+    pair_score,
+    prefilter,
+)
+
+
+def _brute(h: np.ndarray, r: int) -> set[tuple[int, int]]:
+    d = np.bitwise_count(h[:, None] ^ h[None, :])
+    i, j = np.triu_indices(len(h), 1)
+    keep = d[i, j] <= r
+    return set(zip(i[keep].tolist(), j[keep].tolist(), strict=True))
+
+
+def test_hamming_exact():
+    a = np.array([0, 0xFF, 2**64 - 1], dtype=np.uint64)
+    b = np.array([0, 0x0F, 0], dtype=np.uint64)
+    assert hamming(a, b).tolist() == [0, 4, 64]
+
+
+@pytest.mark.parametrize("n", [2, 100, 25_000])
+@pytest.mark.parametrize("r", [0, 8, 16])
+def test_chunk_plan_covers_64_bits(n, r):
+    widths = chunk_plan(n, r)
+    assert sum(widths) == 64 and all(4 <= w <= 16 for w in widths)
+
+
+def test_candidates_small_exact():
+    h = np.array([0b0, 0b1, 0b111, 2**63, 0b1], dtype=np.uint64)
+    i, j, d = candidate_pairs(h, 1)
+    assert list(zip(i.tolist(), j.tolist(), d.tolist(), strict=True)) == [
+        (0, 1, 1), (0, 3, 1), (0, 4, 1), (1, 4, 0)]
+    i, j, d = candidate_pairs(h, 0)
+    assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(1, 4)]
+    assert len(candidate_pairs(h[:1], 5)[0]) == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seeds=st.integers(0, 2**32 - 1),
+    n=st.integers(2, 120),
+    r=st.integers(0, 20),
+    planted=st.integers(0, 30),
+)
+def test_candidates_equal_brute_force(seeds, n, r, planted):
+    rng = np.random.default_rng(seeds)
+    h = rng.integers(0, 2**63, n, dtype=np.int64).astype(np.uint64) << np.uint64(1)
+    h |= rng.integers(0, 2, n).astype(np.uint64)
+    for _ in range(planted):  # near copies so small radii have hits
+        a, b = rng.integers(0, n, 2)
+        flip = np.uint64(0)
+        for bit in rng.choice(64, size=int(rng.integers(0, r + 3)), replace=False):
+            flip |= np.uint64(1) << np.uint64(int(bit))
+        h[b] = h[a] ^ flip
+    i, j, d = candidate_pairs(h, r)
+    got = list(zip(i.tolist(), j.tolist(), strict=True))
+    assert got == sorted(set(got)), "pairs are unique and sorted"
+    assert set(got) == _brute(h, r)
+    assert (d == hamming(h[i], h[j])).all() and (d <= r).all()
+
+
+def test_candidates_are_subquadratic_at_25k():
+    rng = np.random.default_rng(0)
+    h = rng.integers(0, 2**63, 25_000, dtype=np.int64).astype(np.uint64)
+    h[1::2][:100] = h[0::2][:100] ^ np.uint64(0b101)
+    i, _j, _ = candidate_pairs(h, 12)
+    assert len(i) >= 100  # the planted pairs (plus chance ones); no 25k x 25k matrix was built
+
+
+# ----------------------------------------------------------------------------- verification
+
+
+def _thumb(seed: int) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = np.full((180, 320), 90, np.uint8)
+    img[:80] = 200
+    for _ in range(5):
+        x, y = int(rng.integers(0, 280)), int(rng.integers(90, 160))
+        cv2.rectangle(img, (x, y), (x + 40, y + 20), int(rng.integers(0, 60)), -1)
+    return cv2.resize(img, imaging.THUMB_SIZE, interpolation=cv2.INTER_AREA)
+
+
+def test_identical_scores_zero_and_histogram_match_inverts_brightness():
+    a = _thumb(0)
+    assert pair_score(a, a) == 0.0
+    brighter = np.clip(a.astype(np.float32) * 1.15, 0, 255)
+    assert np.abs(match_histogram(brighter, a.astype(np.float32)) - a).max() <= 1.0
+
+
+def test_block_scores_shape_and_local_change():
+    a = _thumb(0).astype(np.float32)
+    b = a.copy()
+    b[20:26, 40:46] = 255 - b[20:26, 40:46]  # one local change
+    s = block_scores(a, b, block=6, margin=3)
+    assert s.shape == (8 * 15,)
+    assert int((s > 0.1).sum()) <= 4 and s.max() > 0.5  # the z-score shifts the rest a little
+
+
+def test_synthetic_near_duplicates_pass_and_hard_negatives_fail():
+    sr = pytest.importorskip("bddoia_tools.synth_render")
+    rng = np.random.default_rng(5)
+    cfg = NearDupConfig()
+    scores, hard = [], []
+    for k in range(6):
+        scene = sr.random_scene(rng)
+        img = sr.render(scene, (640, 360), k)
+        base = imaging.probe_bytes(sr.encode_jpeg(img))
+        for kind in sr.PERTURB_KINDS:
+            p = imaging.probe_bytes(sr.perturb(img, kind, rng))
+            scores.append(pair_score(base.thumb_array(), p.thumb_array(), cfg))
+        other = sr.render(sr.vary_foreground(scene, rng), (640, 360), 100 + k)
+        p = imaging.probe_bytes(sr.encode_jpeg(other))
+        hard.append(pair_score(base.thumb_array(), p.thumb_array(), cfg))
+    assert max(scores) <= cfg.block_threshold
+    assert min(hard) > cfg.block_threshold
+
+
+def test_find_near_duplicates_two_stages():
+    thumbs = [_thumb(0), _thumb(0), _thumb(1), _thumb(2)]
+    hashes = np.array([5, 5 ^ 0b11, 5 ^ 0b111, 2**63], dtype=np.uint64)
+    i, j, d, s = find_near_duplicates(hashes, thumbs, NearDupConfig(hamming_radius=4))
+    # (0,1): candidate and same thumbnail; (0,2), (1,2): candidates, different scenes
+    assert list(zip(i.tolist(), j.tolist(), d.tolist(), strict=True)) == [(0, 1, 2)]
+    assert s.tolist() == [0.0]
+
+
+def test_coarse_prefilter_ignores_brightness_rejects_other_scenes():
+    a = _thumb(0)
+    brighter = np.clip(a.astype(np.float32) * 1.12, 0, 255).astype(np.uint8)
+    import cv2
+
+    noise = np.random.default_rng(3).integers(0, 256, (6, 10)).astype(np.uint8)
+    other = cv2.resize(noise, imaging.THUMB_SIZE, interpolation=cv2.INTER_CUBIC)  # another scene
+    sig = coarse_signatures([a, brighter, other])
+    d = coarse_distances(sig, np.array([0, 0]), np.array([1, 2]))
+    assert d[0] < 0.03 < NearDupConfig().coarse_threshold < d[1]
+    ii, jj, dd = prefilter([a, brighter, other], np.array([0, 0]), np.array([1, 2]),
+                           np.array([3, 4]))
+    assert (ii.tolist(), jj.tolist(), dd.tolist()) == ([0], [1], [3])
+
+
+def test_stop_below_gives_the_same_decision():
+    a, b, c = _thumb(0), np.roll(_thumb(0), 1, axis=1), _thumb(3)
+    thr = NearDupConfig().block_threshold
+    for x, y in ((a, b), (a, c)):
+        full, fast = pair_score(x, y), pair_score(x, y, stop_below=thr)
+        assert (full <= thr) == (fast <= thr) and fast >= full
