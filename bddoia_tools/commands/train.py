@@ -1,0 +1,118 @@
+"""``bddoia train``: phase 1 or phase 2 training of the object-induced model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bddoia_tools.cli import echo_err, force_option, label_map_option, seed_option
+
+
+def _size(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter("use WxH, e.g. 1280x736") from None
+    return (w, h)
+
+
+@click.command()
+@click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder (checkpoints, metrics.parquet, config.json).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="JSON (or YAML) file of TrainConfig options; flags override it.")
+@click.option("--model", type=click.Choice(["tiny", "oia-r50"]), default=None,
+              help="Registered model (default tiny; oia-r50 is the paper's).")
+@click.option("--head", type=click.Choice(["edl", "bce"]), default=None,
+              help="edl: evidential Beta per label (default); bce: the original OIA head.")
+@click.option("--loss", type=click.Choice(["digamma", "log", "mse"]), default=None,
+              help="EDL loss (default digamma).")
+@click.option("--evidence", type=click.Choice(["softplus", "relu", "exp"]), default=None,
+              help="Evidence function of the EDL head (default softplus).")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Default 50.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None,
+              help="Global batch size (paper: 4).")
+@click.option("--image-size", callback=_size, default=None, help="WxH (paper: 1280x736).")
+@click.option("--lr", type=float, default=None, help="Default 1e-3 (phase 1), 1e-5 (phase 2).")
+@click.option("--weight-decay", type=float, default=None, help="Default 1e-4 / 1e-6.")
+@click.option("--lr-step", type=click.IntRange(min=1), default=None,
+              help="Epochs between lr x0.1 (default 10 / 5).")
+@click.option("--early-stop", type=click.Choice(["val_loss", "val_auc"]), default=None)
+@click.option("--patience", type=click.IntRange(min=1), default=None, help="Default 10 epochs.")
+@click.option("--augment/--no-augment", "augment", default=None,
+              help="Conventional AG: brightness, contrast, colour, noise (p=0.5 each).")
+@click.option("--phase", type=click.Choice(["1", "2"]), default=None, help="Default 1.")
+@click.option("--init", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Start from this checkpoint (phase 2: the best phase-1 weights).")
+@click.option("--reweight", type=click.Path(path_type=Path), default=None,
+              help="RW table (split, file_name, weight, rule), e.g. AUDIT/reweighting.")
+@click.option("--augment-table", type=click.Path(path_type=Path), default=None,
+              help="AG table (split, file_name, transform, params), e.g. "
+                   "AUDIT/augmentation_candidates.")
+@click.option("--audit-every", type=click.IntRange(min=0), default=None,
+              help="Phase 2: re-compute the RW and AG tables with the current model every N "
+                   "epochs (through the audit library); 0 = never.")
+@click.option("--separate-selectors/--shared-selector", "separate_selectors", default=None,
+              help="SP: one object selector per action.")
+@click.option("--top-k", type=click.IntRange(min=1), default=None, help="Objects kept (10).")
+@click.option("--freeze-backbone/--train-backbone", default=None,
+              help="tiny: freeze the CNN so features come from the cache.")
+@click.option("--boxes", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Proposals table (e.g. synth's boxes.parquet); default ROOT/boxes.parquet.")
+@click.option("--proposals", type=click.Choice(["auto", "table", "detector", "grid"]),
+              default=None, help="Where boxes come from (default auto).")
+@click.option("--detector-weights", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="Local torchvision fasterrcnn_resnet50_fpn state_dict (oia-r50).")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Feature cache (default SPLITS_DIR/../feature_cache).")
+@click.option("--no-cache", is_flag=True, default=False, help="Never read the feature cache.")
+@click.option("--device", default=None, help="cpu (default) or cuda.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="Image-decoding threads.")
+@click.option("--torch-threads", type=click.IntRange(min=0), default=None,
+              help="torch intra-op threads (0 = torch's default; 1 is fastest on a busy CPU).")
+@click.option("--resume", is_flag=True, default=False, help="Continue RUN from last.pt.")
+@label_map_option
+@seed_option(0)
+@force_option
+def train(splits_dir, out, config_file, no_cache, resume, force, seed, label_map, **opts):
+    """Train the object-induced (evidential) model on SPLITS_DIR.
+
+    \b
+    Examples:
+      bddoia train C/splits --out runs/edl --epochs 30 --image-size 256x144 --batch-size 32
+      bddoia train C/splits --out runs/bce --head bce
+      bddoia train C/splits --out runs/p2 --phase 2 --init runs/edl/best.pt \\
+          --separate-selectors --reweight A/reweighting --augment-table A/augmentation_candidates
+    """
+    from pipelines.train import TrainConfig, load_config_file
+    from pipelines.train import train as run_train
+
+    ctx = click.get_current_context()
+    given = {name for name in ctx.params
+             if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE}
+    base: dict = load_config_file(config_file) if config_file else {}
+    for k, v in opts.items():
+        if v is not None:
+            base[k] = int(v) if k == "phase" else (str(v) if isinstance(v, Path) else v)
+    if no_cache:
+        base["use_cache"] = False
+    if "seed" in given or "seed" not in base:
+        base["seed"] = seed
+    if label_map is not None:
+        base["label_map"] = str(label_map)
+    base.update({"splits_dir": str(splits_dir), "out": str(out), "resume": resume,
+                 "force": force})
+    cfg = TrainConfig.from_mapping(base, str(config_file or "options"))
+    s = run_train(cfg)
+    echo_err(f"trained {s.epochs_completed} epochs on {s.train_images} images in {s.seconds:.1f} s "
+             f"({s.train_images_per_s:.0f} images/s, "
+             f"{'cached features' if s.cached_features else 'from images'})")
+    echo_err(f"best epoch {s.best_epoch}: {s.monitor} {s.best_score:.4f}; "
+             f"val action F1all {s.val.get('val_action_F1all', float('nan')):.3f}, "
+             f"explanation F1all {s.val.get('val_reason_F1all', float('nan')):.3f}")
+    click.echo(s.best_checkpoint)

@@ -1,0 +1,221 @@
+"""The object-induced network (OIA, CVPR '20) with an evidential or a BCE head (HRI '24).
+
+Structure, shapes for batch ``B``, ``P`` candidate boxes, hidden width ``h``::
+
+    extractor(images, boxes) -> global_map (B, C, gh, gw), box_feats (B, P, D)     [frozen or not]
+    global_net(global_map)             -> g (B, h)
+    local_net([box_feats, box geometry]) -> l (B, P, h)
+    selector_j([g, l_i])               -> score (B, P); top-k kept; w = softmax over the k
+    local_j = sum_i w_i l_i             -> (B, h)                     (the selector learns via w)
+    head_j([g, local_j])               -> raw (B, 25 * n_out)
+
+With ``separate_selectors`` (SP) there is one selector and head per action, and label ``l`` is
+read from the head of ``route[l]`` (its action group); otherwise there is one of each. In the
+public OIA code the selector's scores only sort the boxes, so it never receives a gradient; here
+the kept boxes are weighted by the softmax of their scores.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from bddoia_tools.errors import ConfigError
+from bddoia_tools.labels import (
+    DEFAULT_LABEL_MAP,
+    GROUP_ACTION,
+    GROUPS,
+    N_ACTIONS,
+    N_LABELS,
+    LabelMap,
+)
+from model import evidential
+
+HEADS = ("edl", "bce")
+
+
+def label_route(label_map: LabelMap = DEFAULT_LABEL_MAP) -> tuple[int, ...]:
+    """Which action's selector each label uses under SP: action ``j`` -> ``j``; an explanation
+    -> the action its group explains (group order forward, stop, left, right)."""
+    explained = [g for g in GROUPS if g != GROUP_ACTION]  # forward, stop, left, right
+    route = []
+    for lab in label_map.labels:
+        route.append(lab.index if lab.is_action else explained.index(lab.group))
+    return tuple(route)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a model; stored in every checkpoint."""
+
+    name: str = "tiny"  # a registered model (model/registry.py)
+    head: str = "edl"  # "edl" (two evidences per label) or "bce" (original OIA)
+    evidence: str = "softplus"  # evidence function for the EDL head
+    image_size: tuple[int, int] = (1280, 736)  # (W, H) fed to the extractor; paper 1280x736
+    max_proposals: int = 20  # candidate boxes per image (padded)
+    top_k: int = 10  # boxes the selector keeps (OIA: 10)
+    hidden: int = 128
+    dropout: float = 0.2  # OIA heads use 0.2
+    separate_selectors: bool = False  # SP
+    route: tuple[int, ...] = label_route()
+    grid: tuple[int, int] = (3, 5)  # global features pooled to this grid (rows, cols)
+    width: int = 32  # tiny backbone width
+    freeze_backbone: bool = False  # tiny only; oia-r50 is always frozen
+    detector_weights: str | None = None  # oia-r50: local torchvision state_dict file
+    detector_sha256: str | None = None  # its content hash, checked on load
+
+    def __post_init__(self):
+        if self.head not in HEADS:
+            raise ConfigError(f"model head {self.head!r} is unknown; choose one of {HEADS}")
+        if self.evidence not in evidential.EVIDENCE_FUNCTIONS:
+            raise ConfigError(f"evidence {self.evidence!r} is unknown; choose one of "
+                              f"{evidential.EVIDENCE_FUNCTIONS}")
+        if not 1 <= self.top_k <= self.max_proposals:
+            raise ConfigError(f"top_k={self.top_k} must be in 1..max_proposals={self.max_proposals}")
+        if len(self.route) != N_LABELS or not all(0 <= r < N_ACTIONS for r in self.route):
+            raise ConfigError(f"route must have {N_LABELS} entries in 0..{N_ACTIONS - 1}")
+        w, h = self.image_size
+        if w < 16 or h < 16:
+            raise ConfigError(f"image size {w}x{h} is too small; use at least 16x16")
+
+    @property
+    def n_out(self) -> int:
+        return 2 if self.head == "edl" else 1
+
+    @property
+    def extractor_frozen(self) -> bool:
+        return self.name != "tiny" or self.freeze_backbone
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["image_size"] = list(self.image_size)
+        d["route"] = list(self.route)
+        d["grid"] = list(self.grid)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown model config keys {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        for k in ("image_size", "route", "grid"):
+            if k in d:
+                d[k] = tuple(int(v) for v in d[k])
+        return cls(**d)
+
+
+class OIANet(nn.Module):
+    """Extractor + global/local nets + selector(s) + head(s); see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig, extractor: nn.Module):
+        super().__init__()
+        self.cfg = cfg
+        self.extractor = extractor
+        h = cfg.hidden
+        c, (gh, gw) = extractor.channels, extractor.grid
+        gc = max(8, h // 4)
+        self.global_net = nn.Sequential(
+            nn.Conv2d(c, gc, 1), nn.ReLU(inplace=True), nn.Flatten(),
+            nn.Linear(gc * gh * gw, h), nn.ReLU(inplace=True),
+        )
+        self.local_net = nn.Sequential(nn.Linear(extractor.box_dim + 4, h), nn.ReLU(inplace=True))
+        n_sel = N_ACTIONS if cfg.separate_selectors else 1
+        self.selectors = nn.ModuleList(
+            nn.Sequential(nn.Linear(2 * h, h // 2), nn.ReLU(inplace=True), nn.Linear(h // 2, 1))
+            for _ in range(n_sel)
+        )
+        self.heads = nn.ModuleList(
+            nn.Sequential(
+                nn.Dropout(cfg.dropout), nn.Linear(2 * h, h), nn.ReLU(inplace=True),
+                nn.Dropout(cfg.dropout), nn.Linear(h, N_LABELS * cfg.n_out),
+            )
+            for _ in range(n_sel)
+        )
+        self.register_buffer("route", torch.tensor(cfg.route, dtype=torch.long), persistent=False)
+        w, hh = cfg.image_size
+        self.register_buffer("box_scale", torch.tensor([w, hh, w, hh], dtype=torch.float32),
+                             persistent=False)
+
+    def trainable_state_keys(self) -> list[str]:
+        return [k for k, v in self.named_parameters() if v.requires_grad]
+
+    def forward(self, boxes: torch.Tensor, mask: torch.Tensor, images: torch.Tensor | None = None,
+                global_map: torch.Tensor | None = None,
+                box_feats: torch.Tensor | None = None) -> dict:
+        """Run from images ``(B, 3, H, W)`` RGB in [0, 1] or from extracted (cached) features.
+
+        Args:
+            boxes: ``(B, P, 4)`` candidate boxes in input pixels (padded); mask: ``(B, P)``.
+            images: the input images, or None when ``global_map``/``box_feats`` are given.
+        """
+        if images is not None:
+            if self.extractor.frozen:
+                with torch.no_grad():
+                    global_map, box_feats = self.extractor(images, boxes)
+            else:
+                global_map, box_feats = self.extractor(images, boxes)
+        elif global_map is None or box_feats is None:
+            raise ValueError("give images, or global_map and box_feats")
+        return self.forward_features(global_map, box_feats, boxes, mask)
+
+    def forward_features(self, global_map: torch.Tensor, box_feats: torch.Tensor,
+                         boxes: torch.Tensor, mask: torch.Tensor) -> dict:
+        """Run from extracted (e.g. cached) features; returns ``raw``, selector weights, picks.
+
+        ``raw`` is ``(B, 25, 2)`` for the EDL head and ``(B, 25)`` for BCE;
+        ``selector_weights``/``selected`` are ``(B, n_selectors, k)``.
+        """
+        global_map = global_map.float()
+        box_feats = box_feats.float()
+        mask = mask.bool()
+        g = self.global_net(global_map)  # (B, h)
+        geom = boxes.float() / self.box_scale  # (B, P, 4) in [0, 1]
+        loc = self.local_net(torch.cat([box_feats, geom], dim=-1))  # (B, P, h)
+        b, p, h = loc.shape
+        k = min(self.cfg.top_k, p)
+        g_rep = g[:, None, :].expand(b, p, h)
+        outs, weights, picks = [], [], []
+        for selector, head in zip(self.selectors, self.heads, strict=True):
+            score = selector(torch.cat([g_rep, loc], dim=-1)).squeeze(-1)  # (B, P)
+            score = score.masked_fill(~mask, -1e9)
+            top, idx = score.topk(k, dim=1)  # (B, k)
+            valid = torch.gather(mask, 1, idx).to(loc.dtype)
+            w = torch.softmax(top, dim=1) * valid  # padded boxes weigh 0
+            chosen = torch.gather(loc, 1, idx[..., None].expand(b, k, h))  # (B, k, h)
+            local = (w[..., None] * chosen).sum(dim=1)  # (B, h)
+            outs.append(head(torch.cat([g, local], dim=-1)).view(b, N_LABELS, self.cfg.n_out))
+            weights.append(w)
+            picks.append(idx)
+        if len(outs) == 1:
+            raw = outs[0]
+        else:
+            stacked = torch.stack(outs, dim=1)  # (B, n_sel, 25, n_out)
+            sel = self.route.view(1, 1, N_LABELS, 1).expand(b, 1, N_LABELS, self.cfg.n_out)
+            raw = torch.gather(stacked, 1, sel).squeeze(1)
+        if self.cfg.n_out == 1:
+            raw = raw.squeeze(-1)
+        return {"raw": raw, "selector_weights": torch.stack(weights, 1),
+                "selected": torch.stack(picks, 1)}
+
+    # -- head-specific views of ``raw`` ---------------------------------------------------
+    def objective(self, raw: torch.Tensor, y: torch.Tensor, epoch: int, *, loss: str = "digamma",
+                  anneal_epochs: int = evidential.KL_ANNEAL_EPOCHS,
+                  sample_weight: torch.Tensor | None = None):
+        """``(batch loss, per-sample loss)`` for this model's head."""
+        if self.cfg.head == "edl":
+            alpha, beta = evidential.beta_params(raw, self.cfg.evidence)
+            return evidential.edl_objective(alpha, beta, y, epoch, kind=loss,
+                                            anneal_epochs=anneal_epochs,
+                                            sample_weight=sample_weight)
+        return evidential.bce_objective(raw, y, N_ACTIONS, sample_weight=sample_weight)
+
+    def outputs(self, raw: torch.Tensor):
+        """``(alpha, beta, p)``; alpha/beta are None for the BCE head (no evidence is faked)."""
+        if self.cfg.head == "edl":
+            alpha, beta = evidential.beta_params(raw, self.cfg.evidence)
+            return alpha, beta, evidential.probability(alpha, beta)
+        return None, None, torch.sigmoid(raw)

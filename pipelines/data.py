@@ -1,0 +1,405 @@
+"""Datasets over a splits table and its images: labels, proposals (boxes), augmentation.
+
+- :func:`load_split` reads ``SPLITS_DIR/{split}.parquet`` (docs/CONTRACTS.md) and finds the
+  dataset root in its metadata.
+- Proposals come from a boxes Parquet (``split, file_name, x1, y1, x2, y2, cls, score`` in the
+  image's own pixels, e.g. synth's ``boxes.parquet``), a fixed grid, or the detector
+  (pipelines/features.py); they are scaled to the model's input size and padded to
+  ``max_proposals`` with a mask.
+- :func:`apply_transform` is the one implementation of the augmentation transforms (brightness,
+  contrast, colour, noise, hflip), used by conventional AG, phase-2 AG and the audit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from bddoia_tools.errors import ConfigError, ManifestError
+from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS, LabelMap
+from bddoia_tools.schema import SPLITS
+from bddoia_tools.tables import read_parquet_meta, read_table
+
+SPLIT_COLUMNS = ("split", "file_name", "image_path", "actions", "reasons", "sha256")
+BOX_COLUMNS = ("split", "file_name", "x1", "y1", "x2", "y2", "score")
+TRANSFORMS = ("brightness", "contrast", "colour", "noise", "hflip")
+#: Conventional AG (DESIGN §7): each transform with probability 0.5, mild enough that a red
+#: light stays red (saturation only, never a hue shift).
+AG_PROBABILITY = 0.5
+AG_RANGES = {
+    "brightness": ("delta", -0.12, 0.12),  # added, as a fraction of 255
+    "contrast": ("factor", 0.8, 1.2),  # around the mean grey level
+    "colour": ("factor", 0.8, 1.2),  # saturation: blend with the grey image
+    "noise": ("sigma", 0.0, 0.03),  # Gaussian, as a fraction of 255
+}
+
+
+# ----------------------------------------------------------------------------- split tables
+@dataclass
+class SplitData:
+    """One split: its table (row order kept), the dataset root and the (N, 25) labels."""
+
+    split: str
+    table: pd.DataFrame
+    root: Path
+    path: Path
+    y: np.ndarray = field(repr=False)  # (N, 25) int8
+
+    def image_file(self, i: int) -> Path:
+        return self.root / str(self.table["image_path"].iloc[i])
+
+    @property
+    def file_names(self) -> list[str]:
+        return [str(f) for f in self.table["file_name"]]
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+
+def labels_matrix(df: pd.DataFrame, source: str = "table") -> np.ndarray:
+    """``(N, 25)`` int8 from the ``actions`` (4) and ``reasons`` (21) list columns."""
+    try:
+        a = np.array([list(v) for v in df["actions"]], dtype=np.int8).reshape(len(df), -1)
+        r = np.array([list(v) for v in df["reasons"]], dtype=np.int8).reshape(len(df), -1)
+    except (TypeError, ValueError) as exc:
+        raise ManifestError(f"{source}: actions/reasons are not equal-length 0/1 lists") from exc
+    if len(df) and (a.shape[1] != N_ACTIONS or r.shape[1] != N_LABELS - N_ACTIONS):
+        raise ManifestError(f"{source}: expected 4 actions and 21 reasons per row, got "
+                            f"{a.shape[1]} and {r.shape[1]}")
+    y = np.concatenate([a, r], axis=1) if len(df) else np.zeros((0, N_LABELS), np.int8)
+    if not np.isin(y, (0, 1)).all():
+        raise ManifestError(f"{source}: labels must be 0/1")
+    return y
+
+
+def load_split(splits_dir: str | Path, split: str) -> SplitData:
+    """Read ``splits_dir/{split}.parquet``; the image root is its metadata ``config.root``."""
+    if split not in SPLITS:
+        raise ConfigError(f"unknown split {split!r}; choose one of {SPLITS}")
+    d = Path(splits_dir)
+    path = d / f"{split}.parquet"
+    df = read_table(path, f"{split} split table", SPLIT_COLUMNS)
+    meta = read_parquet_meta(path)
+    root = (meta.get("config") or {}).get("root")
+    root_p = Path(root) if root else d.parent
+    if not root_p.is_dir():
+        raise ManifestError(f"{path}: dataset root {root_p} (metadata config.root) is not a folder; "
+                            "re-run `bddoia splits` where the images are")
+    df = df.reset_index(drop=True)
+    return SplitData(split, df, root_p, path, labels_matrix(df, str(path)))
+
+
+# ----------------------------------------------------------------------------- images
+def read_image(path: str | Path) -> np.ndarray:
+    """Decode an image as BGR uint8, or raise :class:`ManifestError` naming the file."""
+    p = Path(path)
+    data = np.fromfile(p, dtype=np.uint8) if p.is_file() else None
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
+    if img is None:
+        why = "missing" if data is None else "not a decodable image"
+        raise ManifestError(f"{p}: image {why}; re-run `bddoia clean` and `bddoia splits`")
+    return img
+
+
+def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize BGR ``img`` to ``size = (W, H)`` (area interpolation when shrinking)."""
+    w, h = size
+    if img.shape[1] == w and img.shape[0] == h:
+        return img
+    interp = cv2.INTER_AREA if img.shape[1] > w else cv2.INTER_LINEAR
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+def to_tensor_array(img_bgr: np.ndarray) -> np.ndarray:
+    """BGR uint8 (H, W, 3) -> RGB float32 (3, H, W) in [0, 1]."""
+    return np.ascontiguousarray(img_bgr[:, :, ::-1].transpose(2, 0, 1), dtype=np.float32) / 255.0
+
+
+# ----------------------------------------------------------------------------- transforms
+def apply_transform(img_bgr: np.ndarray, transform: str, params: dict) -> np.ndarray:
+    """Apply one augmentation to a BGR uint8 image; returns a new uint8 image of the same size.
+
+    Args:
+        transform: ``brightness`` (``delta``: added fraction of 255), ``contrast``
+            (``factor`` around the mean grey), ``colour`` (``factor``: saturation), ``noise``
+            (``sigma``: fraction of 255, ``seed``: int), or ``hflip`` (no params; the labels
+            must be remapped with :meth:`LabelMap.flip_vector`, see :func:`flip_labels`).
+        params: the transform's parameters (JSON-able).
+
+    Raises:
+        ConfigError: unknown transform or missing parameter.
+    """
+    img = np.asarray(img_bgr)
+    try:
+        if transform == "hflip":
+            return np.ascontiguousarray(img[:, ::-1])
+        x = img.astype(np.float32)
+        if transform == "brightness":
+            x = x + float(params["delta"]) * 255.0
+        elif transform == "contrast":
+            mean = float(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).mean())
+            x = (x - mean) * float(params["factor"]) + mean
+        elif transform == "colour":
+            grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)[..., None]
+            x = grey + (x - grey) * float(params["factor"])
+        elif transform == "noise":
+            rng = np.random.default_rng(int(params.get("seed", 0)))
+            x = x + rng.normal(0.0, float(params["sigma"]) * 255.0, size=x.shape)
+        else:
+            raise ConfigError(f"unknown transform {transform!r}; choose one of {TRANSFORMS}")
+    except KeyError as exc:
+        raise ConfigError(f"transform {transform!r} needs parameter {exc.args[0]!r}") from None
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def flip_labels(y: np.ndarray, label_map: LabelMap = DEFAULT_LABEL_MAP) -> np.ndarray:
+    """Left<->right remap of a (25,) or (N, 25) label array for a horizontally flipped image."""
+    perm = np.asarray(label_map.flip_permutation())
+    return np.asarray(y)[..., perm]
+
+
+def flip_boxes(boxes: np.ndarray, width: float) -> np.ndarray:
+    """Mirror ``(n, 4)`` x1, y1, x2, y2 boxes in an image of ``width`` pixels."""
+    b = np.asarray(boxes, dtype=np.float32).copy()
+    if len(b):
+        b[:, [0, 2]] = width - b[:, [2, 0]]
+    return b
+
+
+def random_ag(rng: np.random.Generator) -> list[tuple[str, dict]]:
+    """Draw conventional AG: each of brightness, contrast, colour, noise with probability 0.5."""
+    out = []
+    for name, (param, lo, hi) in AG_RANGES.items():
+        if rng.random() < AG_PROBABILITY:
+            params = {param: float(rng.uniform(lo, hi))}
+            if name == "noise":
+                params["seed"] = int(rng.integers(2**31))
+            out.append((name, params))
+    return out
+
+
+# ----------------------------------------------------------------------------- proposals
+@dataclass(frozen=True)
+class Proposals:
+    """Per-image candidate boxes in the model's input pixels, padded: ``(N, P, 4)``, ``(N, P)``."""
+
+    boxes: np.ndarray  # (N, P, 4) float32
+    mask: np.ndarray  # (N, P) bool
+    source: str  # what made them, part of the feature-cache key
+
+
+def grid_boxes(image_size: tuple[int, int], n: int) -> np.ndarray:
+    """A fixed grid of ``n`` boxes covering the image (a detector-free baseline)."""
+    w, h = image_size
+    cols = int(np.ceil(np.sqrt(n * w / h)))
+    rows = int(np.ceil(n / cols))
+    out = []
+    for r in range(rows):
+        for c in range(cols):
+            out.append([c * w / cols, r * h / rows, (c + 1) * w / cols, (r + 1) * h / rows])
+    return np.asarray(out[:n], dtype=np.float32)
+
+
+def read_boxes_table(path: str | Path) -> pd.DataFrame:
+    """A boxes Parquet (docs/CONTRACTS.md), checked for its columns."""
+    df = read_table(path, "boxes table", BOX_COLUMNS)
+    return df
+
+
+def proposals_from_table(data: SplitData, boxes: pd.DataFrame, image_size: tuple[int, int],
+                         max_proposals: int, source: str) -> Proposals:
+    """Take each image's boxes (by ``split, file_name``), best score first, scaled to
+    ``image_size`` from the image's own ``width``/``height`` (or its decoded size)."""
+    w_in, h_in = image_size
+    n = len(data)
+    out = np.zeros((n, max_proposals, 4), np.float32)
+    mask = np.zeros((n, max_proposals), bool)
+    sub = boxes[boxes["split"].astype(str) == data.split]
+    groups = {str(k): g for k, g in sub.groupby(sub["file_name"].astype(str), sort=False)}
+    has_size = {"width", "height"} <= set(data.table.columns)
+    for i, fn in enumerate(data.file_names):
+        g = groups.get(fn)
+        if g is None or not len(g):
+            continue
+        g = g.sort_values("score", ascending=False, kind="stable").head(max_proposals)
+        if has_size and pd.notna(data.table["width"].iloc[i]):
+            w0, h0 = float(data.table["width"].iloc[i]), float(data.table["height"].iloc[i])
+        else:
+            h0, w0 = read_image(data.image_file(i)).shape[:2]
+        xy = np.array(g[["x1", "y1", "x2", "y2"]].to_numpy(np.float32))
+        xy *= np.array([w_in / w0, h_in / h0, w_in / w0, h_in / h0], np.float32)
+        out[i, : len(xy)] = xy
+        mask[i, : len(xy)] = True
+    return Proposals(out, mask, source)
+
+
+def grid_proposals(n: int, image_size: tuple[int, int], max_proposals: int) -> Proposals:
+    b = grid_boxes(image_size, max_proposals)
+    return Proposals(np.broadcast_to(b, (n, *b.shape)).copy(), np.ones((n, len(b)), bool), "grid")
+
+
+def boxes_source_id(path: str | Path) -> str:
+    """Identity of a boxes table for cache keys: its content hash."""
+    h = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return f"table:{h[:16]}"
+
+
+# ----------------------------------------------------------------------------- entries
+@dataclass(frozen=True)
+class Entry:
+    """One training/eval item: a row of the split, optionally with a fixed transform."""
+
+    row: int
+    transform: str | None = None
+    params_json: str = "{}"
+    weight: float = 1.0
+
+    @property
+    def params(self) -> dict:
+        return json.loads(self.params_json)
+
+    def variant(self) -> str:
+        return "" if self.transform is None else f"|{self.transform}|{self.params_json}"
+
+
+def base_entries(data: SplitData, weights: np.ndarray | None = None) -> list[Entry]:
+    w = np.ones(len(data), np.float32) if weights is None else weights
+    return [Entry(i, weight=float(w[i])) for i in range(len(data))]
+
+
+def reweight_vector(data: SplitData, table: pd.DataFrame, source: str) -> np.ndarray:
+    """Per-row weights of ``data`` from a reweighting table (rows not listed keep 1.0)."""
+    missing = [c for c in ("split", "file_name", "weight") if c not in table.columns]
+    if missing:
+        raise ManifestError(f"{source}: reweighting table lacks columns {missing}")
+    sub = table[table["split"].astype(str) == data.split]
+    m = dict(zip(sub["file_name"].astype(str), sub["weight"].astype(float), strict=True))
+    w = np.array([m.get(fn, 1.0) for fn in data.file_names], np.float32)
+    if not np.isfinite(w).all() or (w < 0).any():
+        raise ManifestError(f"{source}: weights must be finite and >= 0")
+    return w
+
+
+def augmentation_entries(data: SplitData, table: pd.DataFrame, source: str,
+                         weights: np.ndarray | None = None) -> list[Entry]:
+    """Extra entries for phase-2 AG: one per augmentation-table row of this split."""
+    missing = [c for c in ("split", "file_name", "transform", "params") if c not in table.columns]
+    if missing:
+        raise ManifestError(f"{source}: augmentation table lacks columns {missing}")
+    index = {fn: i for i, fn in enumerate(data.file_names)}
+    out = []
+    for r in table[table["split"].astype(str) == data.split].itertuples(index=False):
+        i = index.get(str(r.file_name))
+        if i is None:
+            raise ManifestError(f"{source}: {r.file_name} is not in the {data.split} split")
+        if r.transform not in TRANSFORMS:
+            raise ManifestError(f"{source}: {r.file_name}: unknown transform {r.transform!r}")
+        try:
+            params = json.loads(r.params) if isinstance(r.params, str) else dict(r.params or {})
+        except json.JSONDecodeError as exc:
+            raise ManifestError(f"{source}: {r.file_name}: params is not JSON ({exc})") from exc
+        w = 1.0 if weights is None else float(weights[i])
+        out.append(Entry(i, str(r.transform), json.dumps(params, sort_keys=True), w))
+    return out
+
+
+class ImageStore:
+    """Decoded, resized BGR images of a split, kept in memory after first use."""
+
+    def __init__(self, data: SplitData, image_size: tuple[int, int], keep: bool = True):
+        self.data = data
+        self.size = tuple(image_size)
+        self.keep = keep
+        self._cache: dict[int, np.ndarray] = {}
+
+    def get(self, row: int) -> np.ndarray:
+        img = self._cache.get(row)
+        if img is None:
+            img = resize(read_image(self.data.image_file(row)), self.size)
+            if self.keep:
+                self._cache[row] = img
+        return img
+
+
+def materialise(store: ImageStore, props: Proposals, entry: Entry,
+                label_map: LabelMap = DEFAULT_LABEL_MAP,
+                extra: Sequence[tuple[str, dict]] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (image BGR, boxes, labels) of an entry after its fixed transform and ``extra`` ones."""
+    img = store.get(entry.row)
+    boxes = props.boxes[entry.row]
+    y = store.data.y[entry.row]
+    steps = ([(entry.transform, entry.params)] if entry.transform else []) + list(extra)
+    for name, params in steps:
+        img = apply_transform(img, name, params)
+        if name == "hflip":
+            boxes = flip_boxes(boxes, store.size[0])
+            boxes[~props.mask[entry.row]] = 0.0
+            y = flip_labels(y, label_map)
+    return img, boxes, y
+
+
+# ----------------------------------------------------------------------------- batching
+def epoch_order(n: int, *, seed: int, epoch: int, shuffle: bool, rank: int = 0,
+                world: int = 1) -> np.ndarray:
+    """This process's item order for one epoch, as ``torch.utils.data.DistributedSampler``.
+
+    The permutation depends only on ``(seed, epoch)``; it is padded (by wrapping) to a multiple of
+    ``world`` and rank ``r`` takes ``perm[r::world]``, so with ``world`` processes each global
+    batch holds the same items as one process's batch.
+    """
+    order = np.random.default_rng([seed, epoch]).permutation(n) if shuffle else np.arange(n)
+    if world > 1:
+        total = -(-n // world) * world
+        if total > n:
+            order = np.concatenate([order, order[: total - n]])
+        order = order[rank::world]
+    return order
+
+
+class ImageItems:
+    """Items from images: the fixed transform of each entry, plus random AG when ``augment``.
+
+    ``batch(indices)`` returns numpy arrays: ``image (B, 3, H, W)`` RGB float32 in [0, 1],
+    ``boxes (B, P, 4)``, ``mask (B, P)``, ``y (B, 25)`` float32, ``weight (B,)``.
+    AG is drawn from ``(seed, epoch, entry index)`` so it does not depend on batch or process.
+    """
+
+    def __init__(self, store: ImageStore, props: Proposals, entries: Sequence[Entry], *,
+                 label_map: LabelMap = DEFAULT_LABEL_MAP, augment: bool = False, seed: int = 0,
+                 threads: int = 1):
+        self.store, self.props, self.entries = store, props, list(entries)
+        self.label_map, self.augment, self.seed = label_map, augment, seed
+        self.epoch = 0
+        self.threads = max(1, threads)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def item(self, i: int):
+        entry = self.entries[i]
+        extra = random_ag(np.random.default_rng([self.seed, self.epoch, i])) if self.augment else ()
+        img, boxes, y = materialise(self.store, self.props, entry, self.label_map, extra)
+        return to_tensor_array(img), boxes, self.props.mask[entry.row], y, entry.weight
+
+    def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
+        if self.threads > 1 and len(indices) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(self.threads) as ex:
+                items = list(ex.map(self.item, indices))
+        else:
+            items = [self.item(i) for i in indices]
+        img, boxes, mask, y, w = zip(*items, strict=True)
+        return {"image": np.stack(img), "boxes": np.stack(boxes).astype(np.float32),
+                "mask": np.stack(mask), "y": np.stack(y).astype(np.float32),
+                "weight": np.asarray(w, np.float32)}

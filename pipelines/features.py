@@ -1,0 +1,406 @@
+"""The frozen-feature cache: each image's global and per-box features, computed once.
+
+With the extractor frozen (the detector and backbone of ``oia-r50``, or a ``tiny`` model with
+``freeze_backbone``), features depend only on the image bytes, the boxes, any fixed transform and
+the extractor. So they are computed once, stored as float16 in memory-mappable ``.npy`` shards,
+and read by training epochs, evaluation and the audit.
+
+Layout::
+
+    CACHE_DIR/<extractor key>/spec.json         what the key stands for
+    CACHE_DIR/<extractor key>/index.parquet     item key -> (shard, row); written last
+    CACHE_DIR/<extractor key>/shard-00000.{global,local,boxes,mask}.npy
+
+The item key is ``sha256(image sha256 | boxes bytes | transform | params)``; the extractor key
+hashes the extractor config and weights. A second run, phase 2 and the audit reuse the cache;
+new items (e.g. phase-2 augmented variants) go into a new shard.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bddoia_tools.errors import ManifestError
+from bddoia_tools.progress import progress
+from bddoia_tools.tables import write_json_atomic, write_parquet
+from pipelines.data import Entry, ImageItems
+
+_ARRAYS = ("global", "local", "boxes", "mask")
+
+
+def extractor_key(model, proposals_source: str) -> tuple[str, dict]:
+    """Hash of everything the cached features depend on; returns ``(key, spec)``."""
+    import torch
+
+    cfg = model.cfg
+    h = hashlib.sha256()
+    if cfg.detector_sha256 and cfg.name != "tiny":
+        h.update(cfg.detector_sha256.encode())  # file-backed: the weights file's hash suffices
+    else:
+        for k, v in sorted(model.extractor.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes()
+                     if isinstance(v, torch.Tensor) else repr(v).encode())
+    spec = {
+        "model": cfg.name, "image_size": list(cfg.image_size), "grid": list(cfg.grid),
+        "width": cfg.width, "max_proposals": cfg.max_proposals,
+        "detector_sha256": cfg.detector_sha256, "proposals": proposals_source,
+        "extractor_weights": h.hexdigest(),
+    }
+    key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
+    return key, spec
+
+
+def item_key(image_sha256: str, boxes: np.ndarray, entry: Entry) -> str:
+    h = hashlib.sha256(str(image_sha256).encode())
+    h.update(np.ascontiguousarray(boxes, np.float32).tobytes())
+    h.update(entry.variant().encode())
+    return h.hexdigest()
+
+
+@dataclass
+class CachedArrays:
+    """Features of a list of items, gathered from the cache (float16 views or copies)."""
+
+    global_map: np.ndarray  # (M, C, gh, gw) float16
+    local: np.ndarray  # (M, P, D) float16
+    boxes: np.ndarray  # (M, P, 4) float32
+    mask: np.ndarray  # (M, P) bool
+
+    def __len__(self) -> int:
+        return len(self.mask)
+
+    def take(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        return {"global": self.global_map[idx], "local": self.local[idx],
+                "boxes": self.boxes[idx], "mask": self.mask[idx]}
+
+
+class FeatureCache:
+    """A cache folder for one extractor key (see the module docstring)."""
+
+    def __init__(self, root: str | Path, key: str, spec: dict | None = None):
+        self.dir = Path(root) / key
+        self.key = key
+        self.spec = spec
+        self._index: pd.DataFrame | None = None
+
+    # -- index ---------------------------------------------------------------------------
+    def index(self) -> pd.DataFrame:
+        if self._index is None:
+            p = self.dir / "index.parquet"
+            if p.is_file():
+                try:
+                    self._index = pd.read_parquet(p)
+                except Exception as exc:  # pyarrow raises several types
+                    raise ManifestError(f"{p}: feature-cache index unreadable ({exc}); delete "
+                                        f"{self.dir} to rebuild it") from exc
+            else:
+                self._index = pd.DataFrame({"key": pd.Series([], dtype=str),
+                                            "shard": pd.Series([], dtype="int32"),
+                                            "row": pd.Series([], dtype="int64")})
+        return self._index
+
+    def lookup(self, keys: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """``(shard, row)`` per key; ``-1`` where missing."""
+        idx = self.index()
+        pos = dict(zip(idx["key"], zip(idx["shard"], idx["row"], strict=True), strict=True))
+        shard = np.full(len(keys), -1, np.int64)
+        row = np.full(len(keys), -1, np.int64)
+        for i, k in enumerate(keys):
+            hit = pos.get(k)
+            if hit is not None:
+                shard[i], row[i] = hit
+        return shard, row
+
+    def _shard_path(self, shard: int, name: str) -> Path:
+        return self.dir / f"shard-{shard:05d}.{name}.npy"
+
+    def _load_shard(self, shard: int) -> dict[str, np.ndarray]:
+        out = {}
+        for name in _ARRAYS:
+            p = self._shard_path(shard, name)
+            try:
+                out[name] = np.load(p, mmap_mode="r")
+            except (OSError, ValueError) as exc:
+                raise ManifestError(f"{p}: feature-cache shard unreadable ({exc}); delete "
+                                    f"{self.dir} to rebuild it") from exc
+        return out
+
+    def add(self, keys: Sequence[str], arrays: dict[str, np.ndarray]) -> None:
+        """Write a new shard with ``arrays`` for ``keys``, then the index (atomically)."""
+        if not len(keys):
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if self.spec is not None and not (self.dir / "spec.json").exists():
+            write_json_atomic(self.dir / "spec.json", self.spec)
+        idx = self.index()
+        shard = int(idx["shard"].max()) + 1 if len(idx) else 0
+        for name in _ARRAYS:
+            final = self._shard_path(shard, name)
+            tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp.npy")
+            np.save(tmp, arrays[name])
+            os.replace(tmp, final)
+        new = pd.DataFrame({"key": list(keys), "shard": np.full(len(keys), shard, np.int32),
+                            "row": np.arange(len(keys), dtype=np.int64)})
+        idx = pd.concat([idx, new], ignore_index=True)
+        write_parquet(self.dir / "index.parquet", idx)
+        self._index = idx
+
+    def gather(self, keys: Sequence[str]) -> CachedArrays:
+        """All items of ``keys`` (all must be present) as in-memory arrays in that order."""
+        shard, row = self.lookup(keys)
+        if (shard < 0).any():
+            raise ManifestError(f"{self.dir}: {(shard < 0).sum()} items are not in the cache")
+        parts: dict[str, list] = {n: [] for n in _ARRAYS}
+        order = []
+        for s in np.unique(shard):
+            sel = np.nonzero(shard == s)[0]
+            arr = self._load_shard(int(s))
+            rows = row[sel]
+            for n in _ARRAYS:
+                parts[n].append(np.asarray(arr[n][rows]))
+            order.append(sel)
+        inv = np.argsort(np.concatenate(order), kind="stable")
+        cat = {n: np.concatenate(parts[n])[inv] for n in _ARRAYS}
+        return CachedArrays(cat["global"], cat["local"], cat["boxes"], cat["mask"])
+
+
+def build(model, items: ImageItems, cache: FeatureCache, image_sha256: Sequence[str], *,
+          batch_size: int = 32, device: str = "cpu", desc: str = "features") -> tuple[
+              CachedArrays, dict]:
+    """Make sure every entry of ``items`` is cached (computing missing ones), then gather them.
+
+    ``items`` must not use random AG (cached features are fixed). Returns the arrays in entry
+    order and ``{"computed", "reused", "seconds"}``.
+    """
+    import torch
+
+    if items.augment:
+        raise ValueError("random AG changes pixels every epoch; it cannot use the feature cache")
+    keys = [item_key(image_sha256[e.row], items.props.boxes[e.row], e) for e in items.entries]
+    shard, _ = cache.lookup(keys)
+    todo = [i for i in range(len(keys)) if shard[i] < 0]
+    # duplicates of one key inside ``todo`` are computed once
+    seen: dict[str, int] = {}
+    uniq = []
+    for i in todo:
+        if keys[i] not in seen:
+            seen[keys[i]] = i
+            uniq.append(i)
+    t0 = time.perf_counter()
+    if uniq:
+        extractor = model.extractor.to(device).eval()
+        parts: dict[str, list] = {n: [] for n in _ARRAYS}
+        starts = range(0, len(uniq), batch_size)
+        for s in progress(starts, total=len(starts), desc=desc, unit="batch"):
+            b = items.batch(uniq[s : s + batch_size])
+            with torch.no_grad():
+                glob, loc = extractor(torch.from_numpy(b["image"]).to(device),
+                                      torch.from_numpy(b["boxes"]).to(device))
+            parts["global"].append(glob.cpu().numpy().astype(np.float16))
+            parts["local"].append(loc.cpu().numpy().astype(np.float16))
+            parts["boxes"].append(b["boxes"])
+            parts["mask"].append(b["mask"])
+        cache.add([keys[i] for i in uniq], {n: np.concatenate(v) for n, v in parts.items()})
+    stats = {"computed": len(uniq), "reused": len(keys) - len(todo),
+             "seconds": time.perf_counter() - t0}
+    return cache.gather(keys), stats
+
+
+# ----------------------------------------------------------------------------- proposals
+PROPOSAL_KINDS = ("auto", "table", "detector", "grid")
+
+
+def resolve_proposal_kind(kind: str, boxes: str | Path | None, detector_weights: str | None,
+                          root: Path) -> tuple[str, Path | None]:
+    """Decide where proposals come from: ``(kind, boxes table path or None)``.
+
+    ``auto``: an explicit boxes table, else the detector when weights are given, else
+    ``ROOT/boxes.parquet`` when it exists (synth writes one).
+    """
+    from bddoia_tools.errors import ConfigError
+
+    if kind not in PROPOSAL_KINDS:
+        raise ConfigError(f"proposals {kind!r} unknown; choose one of {PROPOSAL_KINDS}")
+    if kind == "table" or (kind == "auto" and boxes is not None):
+        if boxes is None:
+            raise ConfigError("--proposals table needs --boxes PATH (a boxes Parquet)")
+        p = Path(boxes)
+        if not p.is_file():
+            raise ConfigError(f"{p}: boxes table not found; pass an existing --boxes file")
+        return "table", p
+    if kind == "detector" or (kind == "auto" and detector_weights is not None):
+        return "detector", None
+    if kind == "grid":
+        return "grid", None
+    auto = root / "boxes.parquet"
+    if auto.is_file():
+        return "table", auto
+    raise ConfigError(
+        f"no proposals: pass --boxes PATH (e.g. synth's boxes.parquet), --detector-weights PATH, "
+        f"or --proposals grid (no {auto})"
+    )
+
+
+def make_proposals(model, data, kind: str, boxes_path: Path | None, *, cache_root: Path | None,
+                   device: str = "cpu", batch_size: int = 8):
+    """Proposals for every row of ``data`` at the model's input size (see pipelines/data.py)."""
+    from pipelines.data import (
+        ImageStore,
+        Proposals,
+        boxes_source_id,
+        grid_proposals,
+        proposals_from_table,
+        read_boxes_table,
+    )
+
+    cfg = model.cfg
+    if kind == "table":
+        return proposals_from_table(data, read_boxes_table(boxes_path), cfg.image_size,
+                                    cfg.max_proposals, boxes_source_id(boxes_path))
+    if kind == "grid":
+        return grid_proposals(len(data), cfg.image_size, cfg.max_proposals)
+    return _detector_proposals(model, data, ImageStore(data, cfg.image_size, keep=False),
+                               cache_root=cache_root, device=device, batch_size=batch_size,
+                               proposals_cls=Proposals)
+
+
+def _detector_proposals(model, data, store, *, cache_root, device, batch_size, proposals_cls):
+    """Run the frozen detector (halving the threshold until 10 boxes survive, as OIA does);
+    detections are cached per image hash in ``cache_root/detections-<detector>-<W>x<H>.parquet``."""
+    import torch
+
+    from bddoia_tools.errors import ConfigError
+    from model.detector import detect
+    from pipelines.data import to_tensor_array
+
+    cfg = model.cfg
+    det = getattr(model.extractor, "detector", None)
+    if det is None:
+        raise ConfigError(f"model {cfg.name!r} has no detector; pass --boxes or --proposals grid")
+    w, h = cfg.image_size
+    cache_file = None
+    known: dict[str, np.ndarray] = {}
+    if cache_root is not None:
+        cache_file = Path(cache_root) / f"detections-{(cfg.detector_sha256 or 'x')[:16]}-{w}x{h}.parquet"
+        if cache_file.is_file():
+            old = pd.read_parquet(cache_file)
+            for sha, g in old.groupby("sha256", sort=False):
+                known[str(sha)] = g[["x1", "y1", "x2", "y2"]].to_numpy(np.float32)
+    shas = [str(s) for s in data.table["sha256"]]
+    todo = [i for i, s in enumerate(shas) if s not in known]
+    rows = []
+    det = det.to(device)
+    for s in progress(range(0, len(todo), batch_size), desc="detect", unit="batch"):
+        idx = todo[s : s + batch_size]
+        imgs = torch.from_numpy(np.stack([to_tensor_array(store.get(i)) for i in idx])).to(device)
+        for i, (bx, sc) in zip(idx, detect(det, imgs, min_boxes=cfg.top_k,
+                                           max_boxes=cfg.max_proposals), strict=True):
+            b = bx.cpu().numpy().astype(np.float32)
+            known[shas[i]] = b
+            for (x1, y1, x2, y2), score in zip(b, sc.cpu().numpy(), strict=True):
+                rows.append((shas[i], x1, y1, x2, y2, float(score)))
+    if cache_file is not None and rows:
+        new = pd.DataFrame(rows, columns=["sha256", "x1", "y1", "x2", "y2", "score"])
+        if cache_file.is_file():
+            new = pd.concat([pd.read_parquet(cache_file), new], ignore_index=True)
+        write_parquet(cache_file, new)
+    out = np.zeros((len(data), cfg.max_proposals, 4), np.float32)
+    mask = np.zeros((len(data), cfg.max_proposals), bool)
+    for i, s in enumerate(shas):
+        b = known[s][: cfg.max_proposals]
+        out[i, : len(b)] = b
+        mask[i, : len(b)] = True
+    return proposals_cls(out, mask, f"detector:{(cfg.detector_sha256 or '')[:16]}")
+
+
+# ----------------------------------------------------------------------------- sources
+class CachedSource:
+    """Batches of cached features (torch tensors) for ``model(..., global_map=, box_feats=)``."""
+
+    cached = True
+
+    def __init__(self, arrays: CachedArrays, y: np.ndarray, weight: np.ndarray):
+        self.arrays, self.y, self.weight = arrays, y.astype(np.float32), weight.astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+    def set_epoch(self, epoch: int) -> None:  # cached items are fixed
+        pass
+
+    def batch(self, idx) -> dict:
+        import torch
+
+        idx = np.asarray(idx)
+        a = self.arrays.take(idx)
+        return {"global_map": torch.from_numpy(np.ascontiguousarray(a["global"])),
+                "box_feats": torch.from_numpy(np.ascontiguousarray(a["local"])),
+                "boxes": torch.from_numpy(np.ascontiguousarray(a["boxes"])),
+                "mask": torch.from_numpy(np.ascontiguousarray(a["mask"])),
+                "y": torch.from_numpy(self.y[idx]), "weight": torch.from_numpy(self.weight[idx])}
+
+
+class ImageSource:
+    """Batches decoded from images (with optional random AG) for ``model(..., images=)``."""
+
+    cached = False
+
+    def __init__(self, items: ImageItems):
+        self.items = items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.items.set_epoch(epoch)
+
+    def batch(self, idx) -> dict:
+        import torch
+
+        b = self.items.batch([int(i) for i in idx])
+        return {"images": torch.from_numpy(b["image"]), "boxes": torch.from_numpy(b["boxes"]),
+                "mask": torch.from_numpy(b["mask"]), "y": torch.from_numpy(b["y"]),
+                "weight": torch.from_numpy(b["weight"])}
+
+
+def entry_labels(items: ImageItems) -> np.ndarray:
+    """Labels of each entry after its fixed transform (hflip remaps left<->right)."""
+    from pipelines.data import flip_labels
+
+    y = items.store.data.y
+    out = np.empty((len(items.entries), y.shape[1]), np.int8)
+    for j, e in enumerate(items.entries):
+        out[j] = flip_labels(y[e.row], items.label_map) if e.transform == "hflip" else y[e.row]
+    return out
+
+
+def make_source(model, items: ImageItems, *, use_cache: bool, cache_root: Path | None,
+                proposals_source: str, batch_size: int = 32, device: str = "cpu",
+                desc: str = "features"):
+    """A :class:`CachedSource` when the extractor is frozen, caching is on and there is no
+    random AG; an :class:`ImageSource` otherwise. Returns ``(source, stats or None)``."""
+    if use_cache and model.extractor.frozen and not items.augment and cache_root is not None:
+        key, spec = extractor_key(model, proposals_source)
+        cache = FeatureCache(cache_root, key, spec)
+        shas = [str(s) for s in items.store.data.table["sha256"]]
+        arrays, stats = build(model, items, cache, shas, batch_size=batch_size, device=device,
+                              desc=desc)
+        weight = np.array([e.weight for e in items.entries], np.float32)
+        return CachedSource(arrays, entry_labels(items), weight), stats
+    return ImageSource(items), None
+
+
+def forward_batch(model, batch: dict, device: str = "cpu") -> dict:
+    """Call ``model`` on a batch of either source."""
+    kw = {k: v.to(device) for k, v in batch.items() if k not in ("y", "weight")}
+    return model(**kw)

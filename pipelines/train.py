@@ -1,0 +1,661 @@
+"""Training, phase 1 and phase 2 (DESIGN.md §7), on one process or under ``torchrun``.
+
+Phase 1: the EDL (or BCE) model from scratch, optional conventional AG, Adam lr 1e-3, wd 1e-4,
+lr x0.1 every 10 epochs, early stopping on validation loss or AUC.
+Phase 2: from the best phase-1 weights (``init``), lr 1e-5, wd 1e-6, decay every 5 epochs, with
+any of SP (``separate_selectors``), RW (``reweight`` table) and AG (``augment_table``).
+
+Outputs in ``out``: ``config.json`` (the resolved config), ``metrics.parquet`` (one row per
+epoch), ``best.pt`` and ``last.pt`` (atomic), all re-written after each epoch. ``resume``
+continues from ``last.pt`` with identical results to an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from bddoia_tools.errors import CheckpointError, ConfigError, OutputExistsError
+from bddoia_tools.labels import load_label_map
+from bddoia_tools.locking import LOCK_NAME, output_lock
+from bddoia_tools.progress import progress
+from bddoia_tools.tables import hash_files, provenance, read_table, write_json_atomic, write_parquet
+
+#: Defaults that depend on the phase (DESIGN §7).
+PHASE_DEFAULTS = {
+    1: {"lr": 1e-3, "weight_decay": 1e-4, "lr_step": 10},
+    2: {"lr": 1e-5, "weight_decay": 1e-6, "lr_step": 5},
+}
+#: Architecture options: taken from ``init`` in phase 2 when not given, else these defaults.
+ARCH_DEFAULTS: dict[str, Any] = {
+    "model": "tiny",
+    "head": "edl",
+    "evidence": "softplus",
+    "image_size": (1280, 736),  # paper
+    "hidden": 128,
+    "width": 32,
+    "top_k": 10,  # OIA keeps 10 objects
+    "max_proposals": 20,
+    "dropout": 0.2,  # OIA
+    "freeze_backbone": False,
+    "grid": (3, 5),
+}
+_ARCH_TO_MODEL = {"model": "name"}
+MONITORS = ("val_loss", "val_auc")
+_DERIVED_KEYS = ("proposals_resolved", "boxes_resolved")
+EDL_LOSSES = ("digamma", "log", "mse")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``None`` means "the phase default" or "from ``init``" (see resolved())."""
+
+    splits_dir: str
+    out: str
+    phase: int = 1
+    # architecture (None: from --init, else ARCH_DEFAULTS)
+    model: str | None = None
+    head: str | None = None
+    evidence: str | None = None
+    image_size: tuple[int, int] | None = None  # (W, H)
+    hidden: int | None = None
+    width: int | None = None
+    top_k: int | None = None
+    max_proposals: int | None = None
+    dropout: float | None = None
+    freeze_backbone: bool | None = None
+    grid: tuple[int, int] | None = None
+    separate_selectors: bool = False  # SP
+    # objective
+    loss: str = "digamma"  # EDL loss: digamma | log | mse
+    kl_anneal_epochs: int = 10  # KL weight min(1, epoch / 10)
+    # optimisation
+    epochs: int = 50
+    batch_size: int = 4  # paper; the global batch across processes
+    lr: float | None = None  # phase 1: 1e-3, phase 2: 1e-5
+    weight_decay: float | None = None  # phase 1: 1e-4, phase 2: 1e-6
+    lr_step: int | None = None  # epochs between x lr_gamma; phase 1: 10, phase 2: 5
+    lr_gamma: float = 0.1
+    early_stop: str = "val_loss"  # val_loss (min) or val_auc (max)
+    patience: int = 10  # epochs without improvement before stopping
+    # data
+    augment: bool = False  # conventional AG (brightness, contrast, colour, noise)
+    reweight: str | None = None  # RW table (split, file_name, weight, rule)
+    augment_table: str | None = None  # phase-2 AG table (split, file_name, transform, params)
+    init: str | None = None  # checkpoint to start from (phase 2: the best phase-1 weights)
+    audit_every: int = 0  # phase 2: re-compute the RW and AG tables every N epochs (0 = never)
+    proposals: str = "auto"  # auto | table | detector | grid
+    boxes: str | None = None  # boxes Parquet (e.g. synth's boxes.parquet)
+    detector_weights: str | None = None  # local torchvision state_dict (oia-r50)
+    cache_dir: str | None = None  # feature cache; default <splits_dir>/../feature_cache
+    use_cache: bool = True  # read frozen features from the cache
+    label_map: str | None = None
+    # run
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # image-decoding threads
+    torch_threads: int = 0  # intra-op threads for torch (0 = torch's default); 1 on a busy CPU
+    eval_batch_size: int = 64
+    resume: bool = False
+    force: bool = False
+
+    @classmethod
+    def from_mapping(cls, data: dict, source: str = "config") -> TrainConfig:
+        """Build from a dict (e.g. a ``--config`` JSON file); unknown keys fail."""
+        known = {f.name: f for f in fields(cls)}
+        # what a run resolved (RUN/config.json has these), so a run's config can be reused
+        data = {k: v for k, v in data.items() if k not in _DERIVED_KEYS}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ConfigError(f"{source}: unknown keys {unknown}; known keys: {sorted(known)}")
+        d = dict(data)
+        for k in ("image_size", "grid"):
+            if d.get(k) is not None:
+                d[k] = _pair(d[k], k, source)
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ConfigError(f"{source}: {exc}") from exc
+
+    def resolved(self, init_model_config: dict | None = None) -> TrainConfig:
+        """Fill phase defaults and the architecture (from ``init`` when given); validate."""
+        if self.phase not in PHASE_DEFAULTS:
+            raise ConfigError(f"phase must be 1 or 2, got {self.phase}")
+        if self.phase == 2 and self.init is None:
+            raise ConfigError("phase 2 starts from phase-1 weights: pass --init CKPT")
+        upd: dict[str, Any] = {}
+        for k, v in PHASE_DEFAULTS[self.phase].items():
+            if getattr(self, k) is None:
+                upd[k] = v
+        diffs = []
+        for k, default in ARCH_DEFAULTS.items():
+            mine = getattr(self, k)
+            theirs = None
+            if init_model_config is not None:
+                theirs = init_model_config.get(_ARCH_TO_MODEL.get(k, k))
+                if isinstance(theirs, list):
+                    theirs = tuple(theirs)
+            if mine is None:
+                upd[k] = theirs if theirs is not None else default
+            elif theirs is not None and k not in ("dropout",) and tuple_or(mine) != theirs:
+                diffs.append(f"{k}: {theirs!r} in --init, {mine!r} given")
+        if diffs:
+            raise ConfigError("--init checkpoint has another architecture: " + "; ".join(diffs)
+                              + ". Leave these options out to use the checkpoint's")
+        cfg = replace(self, **upd)
+        cfg._validate()
+        return cfg
+
+    def _validate(self) -> None:
+        if self.loss not in EDL_LOSSES:
+            raise ConfigError(f"loss {self.loss!r} unknown; choose one of {EDL_LOSSES}")
+        if self.early_stop not in MONITORS:
+            raise ConfigError(f"early_stop {self.early_stop!r} unknown; choose one of {MONITORS}")
+        for k in ("epochs", "batch_size", "patience", "lr_step", "eval_batch_size"):
+            if int(getattr(self, k)) < 1:
+                raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.audit_every < 0:
+            raise ConfigError(f"audit_every must be >= 0, got {self.audit_every}")
+        if self.audit_every and (self.phase != 2 or self.head != "edl"):
+            raise ConfigError("--audit-every re-audits an evidential model in phase 2: use it "
+                              "with --phase 2 and the edl head")
+        if self.lr <= 0 or self.weight_decay < 0:
+            raise ConfigError("lr must be > 0 and weight_decay >= 0")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("image_size", "grid"):
+            if d[k] is not None:
+                d[k] = list(d[k])
+        return d
+
+
+def read_phase2_table(path: str | Path, what: str) -> pd.DataFrame:
+    """A phase-2 table: one Parquet file, or a folder of partitions as ``bddoia audit`` writes
+    them (``reweighting/part-<i>-of-<n>.parquet``), concatenated."""
+    p = Path(path)
+    if p.is_dir():
+        parts = sorted(p.glob("*.parquet"))
+        if not parts:
+            raise ConfigError(f"{p}: no Parquet files in this {what} folder")
+        return pd.concat([read_table(f, what) for f in parts], ignore_index=True)
+    return read_table(p, what)
+
+
+def tuple_or(v):
+    return tuple(v) if isinstance(v, list | tuple) else v
+
+
+def _pair(v, name: str, source: str) -> tuple[int, int]:
+    if isinstance(v, str):
+        v = v.lower().replace("x", ",").split(",")
+    try:
+        a, b = (int(x) for x in v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{source}: {name} must be two integers like 1280x736, got {v!r}") from None
+    return a, b
+
+
+def load_config_file(path: str | Path) -> dict:
+    """Read a ``--config`` file (JSON, or YAML when PyYAML is installed) into a dict."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config ({exc.strerror})") from exc
+    if p.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ConfigError(f"{p}: YAML configs need PyYAML; use a .json config") from None
+        data = yaml.safe_load(text)
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{p}: not valid JSON at line {exc.lineno}: {exc.msg}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: a config must be a mapping of option names to values")
+    return data
+
+
+@dataclass
+class RunSummary:
+    """What a run did; also written as ``out/summary.json``."""
+
+    out: str
+    best_checkpoint: str
+    last_checkpoint: str
+    epochs_completed: int
+    best_epoch: int
+    monitor: str
+    best_score: float
+    stopped_early: bool
+    seconds: float
+    train_images_per_s: float
+    cached_features: bool
+    train_images: int
+    val: dict = field(default_factory=dict)  # validation metrics at the best epoch
+
+
+# ----------------------------------------------------------------------------- distributed
+@dataclass(frozen=True)
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> Dist:
+    """Join a ``torchrun`` process group (gloo on CPU, nccl on GPU) when ``WORLD_SIZE > 1``."""
+    import torch.distributed as tdist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    if not tdist.is_initialized():
+        tdist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return Dist(tdist.get_rank(), tdist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _barrier(d: Dist) -> None:
+    if d.world > 1:
+        import torch.distributed as tdist
+
+        tdist.barrier()
+
+
+def _all_sum(d: Dist, values: list[float]) -> list[float]:
+    if d.world == 1:
+        return values
+    import torch
+    import torch.distributed as tdist
+
+    t = torch.tensor(values, dtype=torch.float64)
+    tdist.all_reduce(t)
+    return t.tolist()
+
+
+def _broadcast_flag(d: Dist, flag: bool) -> bool:
+    return bool(_all_sum(d, [float(flag)])[0]) if d.world > 1 else flag
+
+
+# ----------------------------------------------------------------------------- helpers
+def _rng_state() -> dict:
+    import torch
+
+    return {"torch": torch.get_rng_state()}
+
+
+def _set_rng_state(state: dict | None) -> None:
+    import torch
+
+    if state and "torch" in state:
+        torch.set_rng_state(state["torch"])
+
+
+def init_weights_from(model, ckpt: dict) -> None:
+    """Load phase-1 weights; a single selector/head is copied into each SP selector/head."""
+    from model.checkpoint import load_weights, strip_state_prefixes
+
+    state = strip_state_prefixes(ckpt["state_dict"])
+    n_sel = len(model.selectors)
+    have = {int(k.split(".")[1]) for k in state if k.startswith(("selectors.", "heads."))}
+    if n_sel > 1 and have == {0}:
+        extra = {}
+        for k, v in state.items():
+            if k.startswith(("selectors.0.", "heads.0.")):
+                for j in range(1, n_sel):
+                    extra[k.replace(".0.", f".{j}.", 1)] = v
+        state = {**state, **extra}
+    elif n_sel == 1 and len(have) > 1:
+        raise CheckpointError(f"{ckpt.get('path')}: has separate selectors (SP); train phase 2 "
+                              "with --separate-selectors too")
+    load_weights(model, state, source=str(ckpt.get("path")))
+
+
+def _val_auc(y: np.ndarray, p: np.ndarray) -> float:
+    """Mean AUROC of ``p`` over labels with both classes present in ``y``."""
+    from sklearn.metrics import roc_auc_score
+
+    vals = [roc_auc_score(y[:, j], p[:, j]) for j in range(y.shape[1])
+            if 0 < y[:, j].sum() < len(y)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _prepare_out(out: Path, cfg: TrainConfig) -> None:
+    if cfg.resume:
+        if not (out / "last.pt").is_file():
+            raise CheckpointError(f"{out}/last.pt not found; nothing to resume (drop --resume)")
+        return
+    if out.exists() and any(p.name != LOCK_NAME for p in out.iterdir()) and not cfg.force:
+        raise OutputExistsError(f"{out} exists and is not empty; pass --force to overwrite it, "
+                                "--resume to continue it, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("best.pt", "last.pt", "metrics.parquet", "summary.json"):
+        (out / name).unlink(missing_ok=True)
+
+
+_RESUME_FREE = {"resume", "force", "epochs", "patience", "threads", "torch_threads", "device",
+                "eval_batch_size"}
+
+
+def _check_resume(saved: dict, cfg: TrainConfig, path: Path) -> None:
+    mine = cfg.to_dict()
+    diff = [f"{k}: {saved.get(k)!r} vs {mine.get(k)!r}" for k in sorted(mine)
+            if k not in _RESUME_FREE and saved.get(k) != mine.get(k)]
+    if diff:
+        raise CheckpointError(f"{path}: the run was made with other options: " + "; ".join(diff)
+                              + ". Resume with the same options (only epochs/patience may change)")
+
+
+def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_dir: Path,
+             device: str, batch_size: int) -> tuple[Path, Path]:
+    """Re-compute the RW and AG tables with the current model (``--audit-every``) through the
+    audit library; writes them under ``out_dir`` and returns their paths."""
+    from pipelines import audit as A
+    from pipelines.predict import Predictions, infer
+
+    tr = infer(model, base_src, batch_size=batch_size, device=device)
+    pred_t = Predictions(
+        split="train", file_name=train_d.file_names, y=train_d.y, p=tr["p"], alpha=tr["alpha"],
+        beta=tr["beta"], selector_weights=tr["selector_weights"], selected=tr["selected"],
+        boxes=props_t.boxes, mask=props_t.mask, image_size=tuple(mcfg.image_size),
+        head=mcfg.head)
+    rules = A.AuditRules()
+    scorer = A.ModelVariantScorer(
+        model, {"model": mcfg, "label_map": label_map},
+        [train_d.image_file(i) for i in range(len(train_d))],
+        A.prediction_boxes(pred_t, train_d.table), rules.scope, device)
+    tables = A.recompute_tables(pred_t, val_pred, rules, scorer=scorer)
+    rw, ag = out_dir / "reweighting.parquet", out_dir / "augmentation_candidates.parquet"
+    write_parquet(rw, tables.reweighting)
+    write_parquet(ag, tables.augmentation_candidates)
+    write_parquet(out_dir / "thresholds.parquet", tables.thresholds)
+    model.train()
+    return rw, ag
+
+
+# ----------------------------------------------------------------------------- train
+def train(config: TrainConfig, *, on_epoch=None) -> RunSummary:
+    """Train one run (see the module docstring), holding ``out``'s lock on rank 0.
+
+    Args:
+        config: the run's options; ``resolved()`` is applied here.
+        on_epoch: optional callback ``fn(epoch, row)`` after each completed epoch (tests use it
+            to simulate an interruption).
+
+    Raises:
+        ConfigError, ManifestError, CheckpointError, OutputExistsError, LockError: with what to
+        fix.
+    """
+    from model.checkpoint import load_checkpoint
+
+    init_mc = load_checkpoint(config.init)["model_config"] if config.init else None
+    config.resolved(init_mc)  # invalid options fail before the run folder is touched
+    if int(os.environ.get("RANK", "0")) != 0:
+        return _train(config, on_epoch)
+    out = Path(config.out)
+    _prepare_out(out, config)
+    with output_lock(out, "train"):
+        return _train(config, on_epoch)
+
+
+def _train(config: TrainConfig, on_epoch) -> RunSummary:
+    import torch
+
+    from model.checkpoint import load_checkpoint, load_weights, save_checkpoint
+    from model.detector import file_sha256
+    from model.evidential import kl_weight
+    from model.network import ModelConfig, label_route
+    from model.registry import create_model
+    from pipelines import metrics as M
+    from pipelines.data import (
+        ImageItems,
+        ImageStore,
+        augmentation_entries,
+        base_entries,
+        epoch_order,
+        load_split,
+        reweight_vector,
+    )
+    from pipelines.features import (
+        forward_batch,
+        make_proposals,
+        make_source,
+        resolve_proposal_kind,
+    )
+    from pipelines.predict import default_cache_dir, infer
+
+    t_start = time.perf_counter()
+    init_ckpt = load_checkpoint(config.init) if config.init else None
+    cfg = config.resolved(init_ckpt["model_config"] if init_ckpt else None)
+    if cfg.torch_threads:
+        # oversubscribed intra-op threads are catastrophic on a shared CPU (40x slower seen)
+        torch.set_num_threads(cfg.torch_threads)
+    dist = init_distributed(cfg.device)
+    device = cfg.device
+    if device.startswith("cuda") and dist.world > 1:
+        device = f"cuda:{dist.local_rank}"
+    out = Path(cfg.out)
+    label_map = load_label_map(cfg.label_map)
+    if init_ckpt is not None:
+        from model.checkpoint import check_label_map
+
+        check_label_map(init_ckpt, label_map)
+    _barrier(dist)  # rank 0 has prepared and locked ``out``
+
+    train_d = load_split(cfg.splits_dir, "train")
+    val_d = load_split(cfg.splits_dir, "val")
+    if len(train_d) == 0 or len(val_d) == 0:
+        raise ConfigError(f"{cfg.splits_dir}: train and val splits must not be empty")
+    det_weights = cfg.detector_weights
+    if init_ckpt is not None and det_weights is None:
+        det_weights = init_ckpt["model_config"].get("detector_weights")
+    det_sha = None
+    if cfg.model != "tiny" and det_weights is not None and Path(det_weights).is_file():
+        det_sha = file_sha256(det_weights)
+    mcfg = ModelConfig(
+        name=cfg.model, head=cfg.head, evidence=cfg.evidence, image_size=tuple(cfg.image_size),
+        max_proposals=cfg.max_proposals, top_k=cfg.top_k, hidden=cfg.hidden, dropout=cfg.dropout,
+        separate_selectors=cfg.separate_selectors, route=label_route(label_map),
+        grid=tuple(cfg.grid), width=cfg.width, freeze_backbone=bool(cfg.freeze_backbone),
+        detector_weights=str(Path(det_weights).resolve()) if det_weights else None,
+        detector_sha256=det_sha,
+    )
+    torch.manual_seed(cfg.seed)
+    model = create_model(mcfg)
+    if init_ckpt is not None:
+        init_weights_from(model, init_ckpt)
+    model.to(device)
+
+    kind, boxes_p = resolve_proposal_kind(cfg.proposals, cfg.boxes, det_weights, train_d.root)
+    cache_root = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir(cfg.splits_dir)
+    props_t = make_proposals(model, train_d, kind, boxes_p, cache_root=cache_root, device=device)
+    props_v = make_proposals(model, val_d, kind, boxes_p, cache_root=cache_root, device=device)
+
+    store_t = ImageStore(train_d, mcfg.image_size)
+
+    def train_items(rw_path, ag_path):
+        weights = None
+        if rw_path:
+            weights = reweight_vector(train_d, read_phase2_table(rw_path, "reweighting table"),
+                                      str(rw_path))
+        entries = base_entries(train_d, weights)
+        if ag_path:
+            entries += augmentation_entries(train_d,
+                                            read_phase2_table(ag_path, "augmentation table"),
+                                            str(ag_path), weights)
+        return ImageItems(store_t, props_t, entries, label_map=label_map, augment=cfg.augment,
+                          seed=cfg.seed, threads=cfg.threads)
+
+    def build_sources(items_list):
+        """Sources for each items (rank 0 fills the cache first; the others then read it)."""
+        made: list = []
+        for turn in ([0] if dist.world == 1 else [0, 1]):
+            if (turn == 0) == dist.main:
+                made = [make_source(model, it, use_cache=cfg.use_cache, cache_root=cache_root,
+                                    proposals_source=it.props.source, device=device,
+                                    desc=desc)[0] for it, desc in items_list]
+            _barrier(dist)
+        return made
+
+    tables = (cfg.reweight, cfg.augment_table)
+    if cfg.resume and (out / "last.pt").is_file():
+        ex0 = load_checkpoint(out / "last.pt")["extra"]
+        tables = (ex0.get("reweight", tables[0]), ex0.get("augment_table", tables[1]))
+    items_t = train_items(*tables)
+    items_v = ImageItems(ImageStore(val_d, mcfg.image_size), props_v, base_entries(val_d),
+                         label_map=label_map, threads=cfg.threads)
+    src_t, src_v = build_sources([(items_t, "train features"), (items_v, "val features")])
+    base_src = None
+    if cfg.audit_every:
+        base_items = ImageItems(store_t, props_t, base_entries(train_d), label_map=label_map)
+        (base_src,) = build_sources([(base_items, "train features")])
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    net = model
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[dist.local_rank]
+                                      if device.startswith("cuda") else None)
+
+    rows: list[dict] = []
+    start_epoch, best_score, best_epoch, bad = 0, None, -1, 0
+    higher = cfg.early_stop == "val_auc"
+    if cfg.resume:
+        last = load_checkpoint(out / "last.pt")
+        _check_resume(last["train_config"], cfg, out / "last.pt")
+        load_weights(model, last["state_dict"], source=str(out / "last.pt"))
+        opt.load_state_dict(last["optimizer"])
+        sched.load_state_dict(last["scheduler"])
+        _set_rng_state(last["rng"])
+        ex = last["extra"]
+        start_epoch = int(last["epoch"]) + 1
+        best_score, best_epoch, bad = ex.get("best_score"), int(ex["best_epoch"]), int(ex["bad"])
+        if (out / "metrics.parquet").is_file():
+            old = pd.read_parquet(out / "metrics.parquet")
+            rows = old[old["epoch"] <= last["epoch"]].to_dict("records")
+    per_rank = max(1, cfg.batch_size // dist.world)
+    meta = provenance("train", cfg.to_dict(), hash_files([train_d.path, val_d.path]))
+    if dist.main:
+        write_json_atomic(out / "config.json", {**cfg.to_dict(), "proposals_resolved": kind,
+                                                 "boxes_resolved": str(boxes_p) if boxes_p else None})
+    train_cfg_saved = {**cfg.to_dict(), "proposals_resolved": kind,
+                       "boxes_resolved": str(boxes_p) if boxes_p else None}
+    kl_offset = int(init_ckpt["epoch"]) + 1 if (cfg.phase == 2 and init_ckpt is not None) else 0
+    stopped = False
+    img_s = []
+    epoch = start_epoch - 1
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        net.train()
+        src_t.set_epoch(epoch)
+        # phase 2 continues the KL annealing where its --init run stopped (so the weight does
+        # not restart at 0 and validation losses of successive epochs stay comparable)
+        kl_epoch = epoch + kl_offset
+        order = epoch_order(len(src_t), seed=cfg.seed, epoch=epoch, shuffle=True,
+                            rank=dist.rank, world=dist.world)
+        tot, cnt = 0.0, 0
+        steps = range(0, len(order), per_rank)
+        for s in progress(steps, total=len(steps), desc=f"epoch {epoch}", unit="batch"):
+            b = src_t.batch(order[s : s + per_rank])
+            outp = forward_batch(net, b, device)
+            loss, per = model.objective(outp["raw"], b["y"].to(device), kl_epoch, loss=cfg.loss,
+                                        anneal_epochs=cfg.kl_anneal_epochs,
+                                        sample_weight=b["weight"].to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float((per.detach() * b["weight"].to(device)).sum())
+            cnt += len(per)
+        tot, cnt = _all_sum(dist, [tot, float(cnt)])
+        train_s = time.perf_counter() - t0
+        lr_used = opt.param_groups[0]["lr"]
+        sched.step()
+        val = infer(model, src_v, batch_size=cfg.eval_batch_size, device=device, epoch=kl_epoch,
+                    loss=cfg.loss, anneal_epochs=cfg.kl_anneal_epochs)
+        u = None if val["alpha"] is None else 2.0 / (val["alpha"] + val["beta"])
+        tab = M.classification_table(val_d.y, val["p"], u, label_map=label_map)
+        row = {
+            "epoch": epoch, "phase": cfg.phase, "lr": lr_used,
+            "kl_weight": kl_weight(kl_epoch, cfg.kl_anneal_epochs) if cfg.head == "edl" else 0.0,
+            "train_loss": tot / max(cnt, 1.0), "val_loss": val["loss"],
+            "val_auc": _val_auc(val_d.y, val["p"]),
+            "val_action_F1all": tab["action_F1all"], "val_reason_F1all": tab["reason_F1all"],
+            "val_action_mF1": tab["action_mF1"], "val_reason_mF1": tab["reason_mF1"],
+            "val_auroc_u_errors": tab["auroc_u_errors"],
+            "train_seconds": train_s, "train_images_per_s": cnt / max(train_s, 1e-9),
+        }
+        img_s.append(row["train_images_per_s"])
+        score = row[cfg.early_stop]
+        improved = best_score is None or (score > best_score if higher else score < best_score)
+        if improved:
+            best_score, best_epoch, bad = float(score), epoch, 0
+        else:
+            bad += 1
+        row["best"] = bool(improved)
+        rows.append(row)
+        if cfg.audit_every and (epoch + 1) % cfg.audit_every == 0 and epoch + 1 < cfg.epochs:
+            from pipelines.predict import Predictions
+
+            val_pred = Predictions(
+                split="val", file_name=val_d.file_names, y=val_d.y, p=val["p"],
+                alpha=val["alpha"], beta=val["beta"], selector_weights=val["selector_weights"],
+                selected=val["selected"], boxes=props_v.boxes, mask=props_v.mask,
+                image_size=tuple(mcfg.image_size), head=mcfg.head)
+            adir = out / "audit" / f"epoch{epoch:03d}"
+            if dist.main:
+                _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, adir,
+                         device, cfg.eval_batch_size)
+            _barrier(dist)
+            tables = (str(adir / "reweighting.parquet"),
+                      str(adir / "augmentation_candidates.parquet"))
+            items_t = train_items(*tables)
+            (src_t,) = build_sources([(items_t, "train features")])
+            row["train_images_next"] = len(src_t)
+        if dist.main:
+            common = {"train_config": train_cfg_saved, "label_map": label_map, "epoch": epoch,
+                      "metrics": {k: v for k, v in row.items() if k != "best"}}
+            if improved:
+                save_checkpoint(out / "best.pt", model, **common)
+            save_checkpoint(out / "last.pt", model, **common, optimizer=opt.state_dict(),
+                            scheduler=sched.state_dict(), rng=_rng_state(),
+                            extra={"best_score": best_score, "best_epoch": best_epoch,
+                                   "bad": bad, "reweight": tables[0],
+                                   "augment_table": tables[1]})
+            write_parquet(out / "metrics.parquet", pd.DataFrame(rows), meta)
+        _barrier(dist)
+        if on_epoch is not None:
+            on_epoch(epoch, row)
+        if _broadcast_flag(dist, bad >= cfg.patience):
+            stopped = True
+            break
+    final = rows[-1]["epoch"] if rows else -1
+    best_row = next((r for r in rows if r["epoch"] == best_epoch), {})
+    summary = RunSummary(
+        out=str(out), best_checkpoint=str(out / "best.pt"), last_checkpoint=str(out / "last.pt"),
+        epochs_completed=final + 1, best_epoch=best_epoch, monitor=cfg.early_stop,
+        best_score=float(best_score) if best_score is not None else float("nan"),
+        stopped_early=stopped, seconds=time.perf_counter() - t_start,
+        train_images_per_s=float(np.mean(img_s)) if img_s else float("nan"),
+        cached_features=bool(getattr(src_t, "cached", False)), train_images=len(src_t),
+        val={k: v for k, v in best_row.items() if k.startswith("val_")},
+    )
+    if dist.main:
+        write_json_atomic(out / "summary.json", asdict(summary))
+    return summary

@@ -1,0 +1,109 @@
+"""Evaluation and prediction: metrics equal scikit-learn's, files written, CLI, compare."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from sklearn.metrics import f1_score, roc_auc_score
+
+from bddoia_tools.cli import cli
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    from test_train import _cfg, make_toy
+
+    from pipelines.train import train
+
+    root = tmp_path_factory.mktemp("ev")
+    splits = make_toy(root / "toy", {"train": 48, "val": 16, "test": 24}, seed=3)
+    edl = train(_cfg(splits, root / "edl", epochs=2, lr=3e-3))
+    bce = train(_cfg(splits, root / "bce", epochs=2, lr=3e-3, head="bce", freeze_backbone=True))
+    return splits, Path(edl.out), Path(bce.out)
+
+
+def test_predict_and_metrics_equal_sklearn(runs):
+    from pipelines.evaluate import evaluate
+    from pipelines.predict import predict
+
+    splits, edl, _ = runs
+    pr = predict(edl / "best.pt", splits, "test")
+    test = pd.read_parquet(splits / "test.parquet")
+    assert pr.file_name == list(test["file_name"])
+    assert pr.y.shape == (24, 25) and pr.y.dtype == np.int8
+    assert pr.alpha.shape == pr.beta.shape == pr.p.shape == (24, 25)
+    np.testing.assert_allclose(pr.p, pr.alpha / (pr.alpha + pr.beta), rtol=1e-6)  # float32 model
+    np.testing.assert_allclose(pr.u, 2 / (pr.alpha + pr.beta))
+    ev = evaluate(edl / "best.pt", splits, "test")
+    yhat = (pr.p > 0.5).astype(int)
+    assert ev.row["action_F1all"] == pytest.approx(
+        f1_score(pr.y[:, :4], yhat[:, :4], average="samples", zero_division=0))
+    assert ev.row["reason_F1all"] == pytest.approx(
+        f1_score(pr.y[:, 4:], yhat[:, 4:], average="samples", zero_division=0))
+    f1 = f1_score(pr.y, yhat, average=None, zero_division=0)
+    assert ev.row["action_F1_S"] == pytest.approx(f1[1])
+    assert ev.row["reason_mF1"] == pytest.approx(f1[4:].mean())
+    err = (yhat != pr.y).ravel()
+    assert ev.row["auroc_u_errors"] == pytest.approx(roc_auc_score(err, pr.u.ravel()))
+
+
+def test_bce_predictions_have_no_evidence(runs):
+    from pipelines.predict import load_model, predict, predict_images
+
+    splits, _, bce = runs
+    pr = predict(bce / "best.pt", splits, "val")
+    assert pr.alpha is None and pr.beta is None and pr.u is None
+    assert pr.p.shape == (16, 25)
+    # the cached path (frozen backbone) and the direct image path agree
+    model, cfg = load_model(bce / "best.pt")
+    from pipelines.data import load_split, read_image
+
+    d = load_split(splits, "val")
+    boxes = pd.read_parquet(splits.parent / "boxes.parquet")
+    imgs, bx = [], []
+    for i, fn in enumerate(d.file_names[:4]):
+        imgs.append(read_image(d.image_file(i)))
+        b = boxes[(boxes.split == "val") & (boxes.file_name == fn)]
+        bx.append(b[["x1", "y1", "x2", "y2"]].to_numpy())
+    a, b, p = predict_images(model, cfg, imgs, bx)
+    assert a is None and b is None
+    np.testing.assert_allclose(p, pr.p[:4], atol=2e-3)
+
+
+def test_cli_evaluate_writes_tables_and_refuses_clobber(runs):
+    splits, edl, _ = runs
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(edl / "best.pt"), str(splits),
+                                 "--split", "test"])
+    assert r.exit_code == 0, r.output
+    assert "Actions" in r.output and "Explanations and uncertainty" in r.output
+    row = pd.read_parquet(edl / "eval_test.parquet")
+    assert len(row) == 1 and row["run"].iloc[0] == "edl"
+    saved = json.loads((edl / "eval_test.json").read_text())
+    assert saved["action_F1all"] == pytest.approx(row["action_F1all"].iloc[0])
+    preds = pd.read_parquet(edl / "predictions_test.parquet")
+    assert len(preds) == 24 and len(preds["alpha"].iloc[0]) == 25
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(edl / "best.pt"), str(splits)])
+    assert r.exit_code == 1 and "--force" in r.output
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(edl / "missing.pt"), str(splits),
+                                 "--force"])
+    assert r.exit_code == 1 and "checkpoint not found" in r.output
+
+
+def test_cli_compare_side_by_side(runs):
+    splits, edl, bce = runs
+    r = CliRunner().invoke(cli, ["evaluate", "--compare", str(bce), str(edl), "--splits-dir",
+                                 str(splits)])
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    assert lines[0] == "Actions"
+    assert lines[2].startswith("bce ") and lines[3].startswith("edl ")
+    # BCE has no u: its AUROC cell is a dash
+    block = lines[lines.index("Explanations and uncertainty") + 2]
+    assert block.startswith("bce") and "—" in block
+    r = CliRunner().invoke(cli, ["evaluate", "--compare", str(bce)])
+    assert r.exit_code == 1 and "no saved evaluation" in r.output

@@ -1,0 +1,147 @@
+"""The evidential math equals a direct evaluation of the formulas (scipy) on random inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.special import digamma, gammaln
+
+from model import evidential as E
+
+
+@pytest.fixture
+def rand_ab():
+    g = np.random.default_rng(0)
+    alpha = g.uniform(1.0, 20.0, size=(7, 25))
+    beta = g.uniform(1.0, 20.0, size=(7, 25))
+    y = g.integers(0, 2, size=(7, 25))
+    return alpha, beta, y
+
+
+def _t(a):
+    return torch.tensor(a, dtype=torch.float64)
+
+
+def test_digamma_loss_matches_scipy(rand_ab):
+    a, b, y = rand_ab
+    s = a + b
+    want = y * (digamma(s) - digamma(a)) + (1 - y) * (digamma(s) - digamma(b))
+    got = E.edl_loss(_t(a), _t(b), _t(y), "digamma").numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_log_loss_matches_formula(rand_ab):
+    a, b, y = rand_ab
+    s = a + b
+    want = y * (np.log(s) - np.log(a)) + (1 - y) * (np.log(s) - np.log(b))
+    np.testing.assert_allclose(E.edl_loss(_t(a), _t(b), _t(y), "log").numpy(), want, rtol=1e-12)
+
+
+def test_mse_loss_matches_formula(rand_ab):
+    a, b, y = rand_ab
+    s = a + b
+    p = a / s
+    want = (y - p) ** 2 + ((1 - y) - (1 - p)) ** 2 + 2 * p * (1 - p) / (s + 1)
+    np.testing.assert_allclose(E.edl_loss(_t(a), _t(b), _t(y), "mse").numpy(), want, rtol=1e-12)
+
+
+def test_kl_to_uniform_matches_scipy(rand_ab):
+    a, b, _ = rand_ab
+    s = a + b
+    # KL(Dir(a, b) || Dir(1, 1)) = lnΓ(S) − lnΓ(a) − lnΓ(b) − lnΓ(2) + Σ (c − 1)(ψ(c) − ψ(S))
+    want = (gammaln(s) - gammaln(a) - gammaln(b) - gammaln(2.0)
+            + (a - 1) * (digamma(a) - digamma(s)) + (b - 1) * (digamma(b) - digamma(s)))
+    np.testing.assert_allclose(E.kl_to_uniform(_t(a), _t(b)).numpy(), want, rtol=1e-10)
+    # and by numerical integration for one pair: ∫ f ln f over [0, 1] with f the Beta pdf
+    from scipy.integrate import quad
+    from scipy.stats import beta as beta_dist
+
+    a0, b0 = 3.5, 1.7
+    num, _ = quad(lambda x: beta_dist.pdf(x, a0, b0) * beta_dist.logpdf(x, a0, b0), 0, 1)
+    assert float(E.kl_to_uniform(_t(a0), _t(b0))) == pytest.approx(num, rel=1e-6)
+
+
+def test_kl_zero_at_uniform():
+    one = torch.ones(3, 25, dtype=torch.float64)
+    assert torch.allclose(E.kl_to_uniform(one, one), torch.zeros(3, 25, dtype=torch.float64))
+
+
+def test_misleading_kl_removes_correct_evidence(rand_ab):
+    a, b, y = rand_ab
+    at = np.where(y == 1, 1.0, a)
+    bt = np.where(y == 0, 1.0, b)
+    st = at + bt
+    want = (gammaln(st) - gammaln(at) - gammaln(bt)
+            + (at - 1) * (digamma(at) - digamma(st)) + (bt - 1) * (digamma(bt) - digamma(st)))
+    np.testing.assert_allclose(E.misleading_kl(_t(a), _t(b), _t(y)).numpy(), want, rtol=1e-10)
+
+
+@pytest.mark.parametrize(("epoch", "want"), [(0, 0.0), (1, 0.1), (5, 0.5), (10, 1.0), (37, 1.0)])
+def test_kl_annealing(epoch, want):
+    assert E.kl_weight(epoch) == pytest.approx(want)
+    assert E.kl_weight(3, anneal_epochs=0) == 1.0
+
+
+def test_objective_sums_labels_and_weights_samples(rand_ab):
+    a, b, y = rand_ab
+    s = a + b
+    data = y * (digamma(s) - digamma(a)) + (1 - y) * (digamma(s) - digamma(b))
+    at, bt = np.where(y == 1, 1.0, a), np.where(y == 0, 1.0, b)
+    stt = at + bt
+    kl = (gammaln(stt) - gammaln(at) - gammaln(bt)
+          + (at - 1) * (digamma(at) - digamma(stt)) + (bt - 1) * (digamma(bt) - digamma(stt)))
+    per = (data + 0.3 * kl).sum(axis=1)
+    w = np.linspace(0.5, 1.5, 7)
+    loss, per_t = E.edl_objective(_t(a), _t(b), _t(y), epoch=3, sample_weight=_t(w))
+    np.testing.assert_allclose(per_t.numpy(), per, rtol=1e-10)
+    assert float(loss) == pytest.approx(float((per * w).mean()), rel=1e-10)
+
+
+def test_beta_params_and_uncertainty():
+    raw = torch.tensor([[[0.0, 0.0], [10.0, -10.0]]], dtype=torch.float64)  # (1, 2, 2)
+    alpha, beta = E.beta_params(raw, "relu")
+    assert alpha.tolist() == [[1.0, 11.0]]
+    assert beta.tolist() == [[1.0, 1.0]]
+    assert E.probability(alpha, beta).tolist() == [[0.5, 11.0 / 12.0]]
+    assert E.vacuity(alpha, beta).tolist() == [[1.0, 2.0 / 12.0]]
+    a_sp, _ = E.beta_params(raw, "softplus")
+    assert float(a_sp[0, 0]) == pytest.approx(1.0 + np.log(2.0))
+    with pytest.raises(ValueError, match="end in 2"):
+        E.beta_params(torch.zeros(2, 25))
+
+
+def test_entropies_match_formulas(rand_ab):
+    a, b, _ = rand_ab
+    s = a + b
+    p = a / s
+    h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
+    eh = -((a / s) * (digamma(a + 1) - digamma(s + 1))
+           + (b / s) * (digamma(b + 1) - digamma(s + 1))) / np.log(2)
+    np.testing.assert_allclose(E.entropy_bits(_t(p)).numpy(), h, rtol=1e-10)
+    np.testing.assert_allclose(E.expected_entropy_bits(_t(a), _t(b)).numpy(), eh, rtol=1e-10)
+    np.testing.assert_allclose(E.mutual_information_bits(_t(a), _t(b)).numpy(), h - eh,
+                               rtol=1e-8, atol=1e-12)
+    assert float(E.entropy_bits(torch.tensor(0.5))) == pytest.approx(1.0)
+
+
+def test_bce_objective_matches_formula():
+    g = np.random.default_rng(1)
+    z = g.normal(size=(5, 25))
+    y = g.integers(0, 2, size=(5, 25))
+    sig = 1 / (1 + np.exp(-z))
+    pw = np.array([1, 1, 2, 2.0])
+    la = -(pw * y[:, :4] * np.log(sig[:, :4]) + (1 - y[:, :4]) * np.log(1 - sig[:, :4]))
+    lr = -(y[:, 4:] * np.log(sig[:, 4:]) + (1 - y[:, 4:]) * np.log(1 - sig[:, 4:]))
+    want = la.mean(1) + lr.mean(1)
+    loss, per = E.bce_objective(_t(z), _t(y))
+    np.testing.assert_allclose(per.numpy(), want, rtol=1e-10)
+    assert float(loss) == pytest.approx(want.mean())
+
+
+def test_unknown_names_fail():
+    one = torch.ones(2, 25)
+    with pytest.raises(ValueError, match="unknown EDL loss"):
+        E.edl_loss(one, one, one, "hinge")
+    with pytest.raises(ValueError, match="unknown evidence"):
+        E.evidence(one, "tanh")
