@@ -1,0 +1,124 @@
+"""``bddoia audit --checkpoint CKPT SPLITS_DIR --out AUDIT``: per-image uncertainty, phase-2
+weights, augmentation candidates and the ranked ambiguity list, as Parquet and DuckDB.
+
+A thin adapter over :func:`pipelines.audit.run_audit`; the model (torch) is imported only when
+the audit runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bddoia_tools.cli import force_option, out_option
+from bddoia_tools.errors import ConfigError
+from bddoia_tools.schema import SPLITS
+
+
+def _splits(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(s.strip() for s in value.split(",") if s.strip()))
+    bad = [s for s in names if s not in SPLITS]
+    if bad or not names:
+        raise click.BadParameter(f"{value!r}: give a comma-separated subset of "
+                                 f"{','.join(SPLITS)}", ctx=ctx, param=param)
+    return names
+
+
+def _shard(ctx: click.Context, param: click.Parameter, value: str | None):
+    if value is None:
+        return (0, 1)
+    from pipelines.audit import parse_shard
+
+    try:
+        return parse_shard(value)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
+
+
+@click.command("audit")
+@click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Phase-1 checkpoint (.pt from `bddoia train`, EDL head).")
+@click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path), required=False)
+@out_option("Audit folder: <table>/part-<i>-of-<n>.parquet and audit.duckdb.")
+@click.option("--splits", "splits", default=",".join(SPLITS), show_default=True,
+              callback=_splits, help="Splits to audit (val is also scored to fit thresholds).")
+@click.option("--u-threshold", type=float, default=None,
+              help="Fix the u threshold instead of Youden's J on val.")
+@click.option("--h-threshold", type=float, default=None,
+              help="Fix the data-entropy threshold (bits) instead of a val quantile.")
+@click.option("--h-quantile", type=float, default=0.9, show_default=True,
+              help="Quantile of val h_score that marks very high data entropy.")
+@click.option("--scope", type=click.Choice(["actions", "reasons", "all"]), default="actions",
+              show_default=True, help="Labels whose mean u/H score an image and whose errors "
+                                      "make it wrong.")
+@click.option("--no-augment", is_flag=True, help="Skip the augmentation search.")
+@click.option("--augment-max", type=click.IntRange(min=0), default=None,
+              help="Search at most this many (most uncertain) train images.")
+@click.option("--shard", callback=_shard, default=None, metavar="I/N",
+              help="Write partition I of N (0-based); the database reads all partitions.")
+@click.option("--manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Clean manifest. [default: SPLITS_DIR/../manifest.parquet]")
+@click.option("--clean-report", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="clean_report.json with learned rules. [default: beside the manifest]")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Feature cache. [default: SPLITS_DIR/../feature_cache]")
+@click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda.")
+@click.option("--rebuild-db", is_flag=True,
+              help="Only rebuild AUDIT/audit.duckdb from the Parquet parts (e.g. after moving "
+                   "the folder or when all shards are done).")
+@force_option
+def audit(checkpoint: Path | None, splits_dir: Path | None, out: Path, splits: tuple[str, ...],
+          u_threshold: float | None, h_threshold: float | None, h_quantile: float, scope: str,
+          no_augment: bool, augment_max: int | None, shard: tuple[int, int],
+          manifest: Path | None, clean_report: Path | None, cache_dir: Path | None,
+          batch_size: int, device: str, rebuild_db: bool, force: bool) -> None:
+    """Audit a phase-1 checkpoint: u = 2/S, data entropy, weights, augmentations, ambiguity.
+
+    Writes label_scores, image_scores, reweighting (for `bddoia train --phase 2 --reweight`),
+    augmentation_candidates (for --augment), ambiguity and thresholds under AUDIT/ as Parquet,
+    and AUDIT/audit.duckdb with views over them and the clean manifest (see docs/AUDIT.md).
+    Thresholds are chosen on val: u by Youden's J, H by an upper quantile.
+
+    \b
+    Example:
+      bddoia audit --checkpoint runs/p1/best.pt OUT/splits --out OUT/audit
+      bddoia audit --checkpoint best.pt OUT/splits --out OUT/audit --shard 0/4 --no-augment
+      bddoia query OUT/audit reweighting_summary
+    """
+    import time
+
+    if rebuild_db:
+        from reports.db import build_database
+
+        t0 = time.perf_counter()
+        db = build_database(out)
+        click.echo(f"Rebuilt {db} in {time.perf_counter() - t0:.1f}s")
+        return
+    if checkpoint is None:
+        raise click.UsageError("--checkpoint is required (or give --rebuild-db)")
+    if splits_dir is None:
+        raise click.UsageError("SPLITS_DIR is required (the folder of train/val/test.parquet)")
+    from bddoia_tools.progress import progress
+    from pipelines.audit import AuditConfig, AuditRules, run_audit
+
+    rules = AuditRules(scope=scope, u_threshold=u_threshold, h_threshold=h_threshold,
+                       h_quantile=h_quantile, augment_max=augment_max)
+    config = AuditConfig(checkpoint=checkpoint, splits_dir=splits_dir, out=out, splits=splits,
+                         rules=rules, augment=not no_augment, shard=shard, manifest=manifest,
+                         clean_report=clean_report, cache_dir=cache_dir, batch_size=batch_size,
+                         device=device, force=force)
+    res = run_audit(config, progress=progress)
+    r = res.rows
+    for note in res.notices:
+        click.echo(f"note: {note}", err=True)
+    click.echo(
+        f"Audited {r['image_scores']} images ({r['label_scores']} label rows) of "
+        f"{','.join(splits)} in {res.seconds:.1f}s; u_threshold={res.thresholds['u_threshold']:.4f} "
+        f"h_threshold={res.thresholds['h_threshold']:.4f}"
+    )
+    click.echo(f"  reweighting: {r['reweighting']} train rows; augmentation candidates: "
+               f"{r['augmentation_candidates']}; ambiguity: {r['ambiguity']} rows")
+    click.echo(f"  wrote {out}/<table>/part-{shard[0]}-of-{shard[1]}.parquet"
+               + (f" and {res.database}" if res.database else ""))

@@ -1,0 +1,130 @@
+"""Evidential uncertainty per label from Beta evidence (DESIGN.md §5). Pure numpy, no torch.
+
+For each of the 25 labels the evidential head gives ``alpha = e+ + 1`` and ``beta = e- + 1``
+(K = 2 per label). Everything here is elementwise over arrays of any shape (usually ``(N, 25)``):
+
+- ``S = alpha + beta``, ``p = alpha / S``, **``u = 2 / S``** (vacuity; never summed over labels);
+- ``entropy`` H = −p log₂ p − (1 − p) log₂(1 − p), the entropy of the expected probability, in bits;
+- ``expected_entropy`` E[H] = −Σ_{c∈{α,β}} (c/S)(ψ(c + 1) − ψ(S + 1)) / ln 2, the expected entropy of
+  the Bernoulli under Beta(α, β), in bits (aleatoric part);
+- ``mutual_info`` = H − E[H] ≥ 0 (epistemic part).
+
+``digamma`` is implemented here (recurrence + asymptotic series, |error| < 1e-12 for x > 0) so the
+audit needs nothing beyond numpy; tests compare it and the formulas against scipy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_LN2 = float(np.log(2.0))
+
+# Asymptotic series of digamma: psi(x) ~ ln x - 1/(2x) - sum_k B_2k / (2k x^2k), used for x >= 6.
+_DIGAMMA_COEFS = (
+    1.0 / 12.0,
+    -1.0 / 120.0,
+    1.0 / 252.0,
+    -1.0 / 240.0,
+    1.0 / 132.0,
+    -691.0 / 32760.0,
+    1.0 / 12.0,
+)
+_DIGAMMA_SHIFT = 6.0
+
+
+def digamma(x: np.ndarray | float) -> np.ndarray:
+    """The digamma function ψ(x) for real x > 0, elementwise, float64.
+
+    Args:
+        x: array-like of positive values.
+
+    Returns:
+        ψ(x) with the shape of ``x``. Values ≤ 0 or NaN give NaN.
+    """
+    y = np.array(x, dtype=np.float64, copy=True)
+    bad = ~(y > 0)
+    y[bad] = 1.0
+    acc = np.zeros_like(y)
+    # psi(x) = psi(x + 1) - 1/x: shift every value up to >= 6, where the series is accurate.
+    while True:
+        small = y < _DIGAMMA_SHIFT
+        if not small.any():
+            break
+        acc[small] -= 1.0 / y[small]
+        y[small] += 1.0
+    inv2 = 1.0 / (y * y)
+    series = np.zeros_like(y)
+    for c in reversed(_DIGAMMA_COEFS):
+        series = (series + c) * inv2
+    out = np.log(y) - 0.5 / y - series + acc
+    out[bad] = np.nan
+    return out
+
+
+@dataclass(frozen=True)
+class EvidentialScores:
+    """Per-label scores, each an array with the shape of ``alpha`` (usually ``(N, 25)``)."""
+
+    S: np.ndarray
+    p: np.ndarray
+    u: np.ndarray
+    entropy: np.ndarray
+    expected_entropy: np.ndarray
+    mutual_info: np.ndarray
+
+
+def check_evidence(alpha: np.ndarray, beta: np.ndarray, what: str = "evidence") -> None:
+    """Raise ``ValueError`` unless alpha and beta have one shape and are finite and ≥ 1.
+
+    ``alpha = e+ + 1`` with non-negative evidence, so anything below 1 (beyond rounding) is a bug
+    in the producer, not a data defect.
+    """
+    if alpha.shape != beta.shape:
+        raise ValueError(f"{what}: alpha {alpha.shape} and beta {beta.shape} differ in shape")
+    for name, arr in (("alpha", alpha), ("beta", beta)):
+        if arr.size and not np.isfinite(arr).all():
+            raise ValueError(f"{what}: {name} has NaN or infinite values")
+        if arr.size and float(arr.min()) < 1.0 - 1e-9:
+            raise ValueError(
+                f"{what}: {name} has values below 1 (min {float(arr.min()):.6g}); "
+                "alpha/beta must be evidence + 1"
+            )
+
+
+def binary_entropy_bits(p: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+    """H(p) = −p log₂ p − q log₂ q in bits with ``q = 1 − p`` (pass q for precision); H(0) = 0."""
+    p = np.asarray(p, dtype=np.float64)
+    q = 1.0 - p if q is None else np.asarray(q, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -(np.where(p > 0, p * np.log2(p), 0.0) + np.where(q > 0, q * np.log2(q), 0.0))
+    return h
+
+
+def evidential_scores(alpha: np.ndarray, beta: np.ndarray) -> EvidentialScores:
+    """S, p, u = 2/S, H, E[H] and mutual information for Beta(alpha, beta), elementwise.
+
+    Args:
+        alpha: ``(N, 25)`` (any shape) float, evidence for the label being 1, plus 1.
+        beta: same shape, evidence for 0, plus 1.
+
+    Returns:
+        :class:`EvidentialScores` (all float64, same shape).
+
+    Raises:
+        ValueError: shapes differ, or values are non-finite or below 1.
+    """
+    alpha = np.asarray(alpha, dtype=np.float64)
+    beta = np.asarray(beta, dtype=np.float64)
+    check_evidence(alpha, beta)
+    S = alpha + beta  # (N, 25) Beta strength per label
+    p = alpha / S  # expected probability of the label
+    q = beta / S
+    u = 2.0 / S  # (N, 25) vacuity per label, K = 2
+    entropy = binary_entropy_bits(p, q)
+    psi_s1 = digamma(S + 1.0)
+    expected_nats = -(p * (digamma(alpha + 1.0) - psi_s1) + q * (digamma(beta + 1.0) - psi_s1))
+    expected_entropy = expected_nats / _LN2
+    mutual_info = entropy - expected_entropy
+    return EvidentialScores(S, p, u, entropy, expected_entropy, mutual_info)

@@ -1,0 +1,370 @@
+"""The audit database: ``AUDIT/audit.duckdb`` with views over the Parquet parts, and a read-only
+query helper.
+
+Layout. ``bddoia audit`` writes each table as ``AUDIT/<table>/part-<i>-of-<n>.parquet`` (one file
+per ``--shard``). :func:`build_database` creates ``AUDIT/audit.duckdb`` holding
+
+- one view per audit table, ``SELECT * FROM read_parquet('<AUDIT>/<table>/*.parquet')``, so every
+  partition present is part of the table (``ambiguity`` is re-ranked over all partitions;
+  ``thresholds`` keeps distinct rows, as every shard writes the same ones);
+- ``manifest`` and ``splits`` views over the clean manifest and the split tables the audit read;
+- ``labels`` (a small table: index, code, name, group) and joined views
+  ``image_scores_manifest``, ``ambiguity_manifest`` and ``label_scores_named``;
+- ``audit_info`` (key/value: where the views point, shard layout).
+
+View paths are **absolute** (resolved when the database is built), so the file works from any
+working directory (``duckdb AUDIT/audit.duckdb < reports/sql/NAME.sql``). After moving the folder,
+rebuild it: ``bddoia audit --rebuild-db --out AUDIT`` (or :func:`build_database`).
+The file is built in a temporary file beside the target and renamed over it (atomic).
+
+Queries. :func:`run_query` opens the database read-only, refuses any statement that is not a
+``SELECT``/``EXPLAIN``/``SHOW``/``DESCRIBE`` or a read-only ``PRAGMA`` (so no INSERT, UPDATE,
+DELETE, CREATE, DROP, ATTACH, INSTALL, LOAD, COPY, SET...), sandboxes file access to the folders
+the views read, disables extension auto-loading, locks the configuration, and passes values as
+query parameters (``$name`` or ``?``), never formatted into the SQL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from bddoia_tools.errors import ConfigError, ManifestError
+from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
+from bddoia_tools.schema import SPLITS
+
+DB_NAME = "audit.duckdb"
+SQL_DIR = Path(__file__).with_name("sql")
+
+#: The audit tables (same names as ``pipelines.audit.TABLES``; kept here so that building and
+#: querying the database never imports the audit pipeline).
+AUDIT_TABLES: tuple[str, ...] = (
+    "label_scores",
+    "image_scores",
+    "reweighting",
+    "augmentation_candidates",
+    "ambiguity",
+    "thresholds",
+)
+_AMBIGUITY_KINDS = ("confident_disagreement", "high_data_uncertainty",
+                    "duplicate_label_conflict", "rule_violation")
+_PART = re.compile(r"part-(\d+)-of-(\d+)\.parquet")
+
+#: PRAGMAs that only read (anything else is refused).
+READ_ONLY_PRAGMAS = frozenset({"show_tables", "show_tables_expanded", "table_info", "show",
+                               "database_size", "version", "storage_info", "database_list",
+                               "functions", "collations", "platform", "metadata_info"})
+
+
+class QueryRefusedError(ConfigError):
+    """A statement given to ``bddoia query`` would write or reach outside the audit."""
+
+
+def _sql_str(value: str) -> str:
+    return "'" + value.replace("'", "''") + "'"
+
+
+def audit_parts(audit_dir: Path) -> dict[str, list[Path]]:
+    """The partitions of each audit table; refuses a mix of shard layouts.
+
+    Raises:
+        ManifestError: no audit tables, or parts of different ``-of-<n>`` layouts.
+    """
+    out: dict[str, list[Path]] = {}
+    layouts: dict[int, Path] = {}
+    for t in AUDIT_TABLES:
+        parts = sorted((audit_dir / t).glob("part-*-of-*.parquet"))
+        for p in parts:
+            m = _PART.fullmatch(p.name)
+            if m:
+                layouts.setdefault(int(m.group(2)), p)
+        out[t] = parts
+    if not any(out.values()):
+        raise ManifestError(f"{audit_dir}: no audit tables found (expected <table>/part-*.parquet);"
+                            " run `bddoia audit --checkpoint CKPT SPLITS_DIR --out AUDIT` first")
+    if len(layouts) > 1:
+        ex = ", ".join(str(p) for p in layouts.values())
+        raise ManifestError(f"{audit_dir}: partitions of different shard layouts ({ex}); re-run "
+                            "the audit with --force or remove the stale parts")
+    return out
+
+
+def _audit_inputs(audit_dir: Path) -> tuple[Path | None, Path | None]:
+    """(manifest, splits_dir) recorded by the audit run(s) in ``AUDIT/config/*.json``."""
+    manifest = splits = None
+    for f in sorted((audit_dir / "config").glob("*.json")):
+        try:
+            info = json.loads(f.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            continue
+        manifest = manifest or (Path(info["manifest"]) if info.get("manifest") else None)
+        splits = splits or (Path(info["splits_dir"]) if info.get("splits_dir") else None)
+    return manifest, splits
+
+
+def build_database(
+    audit_dir: str | Path,
+    *,
+    manifest: str | Path | None = None,
+    splits_dir: str | Path | None = None,
+    label_map: LabelMap = DEFAULT_LABEL_MAP,
+) -> Path:
+    """(Re)build ``AUDIT/audit.duckdb`` atomically from the Parquet parts present.
+
+    Args:
+        audit_dir: the audit output folder.
+        manifest: the clean manifest (default: recorded in ``AUDIT/config/*.json``).
+        splits_dir: the split tables' folder (default: recorded likewise).
+        label_map: label names and groups for the ``labels`` table.
+
+    Returns:
+        The database path.
+
+    Raises:
+        ManifestError: no tables, or mixed shard layouts.
+    """
+    import duckdb
+
+    audit_dir = Path(audit_dir).resolve()
+    parts = audit_parts(audit_dir)
+    rec_manifest, rec_splits = _audit_inputs(audit_dir)
+    manifest_p = Path(manifest).resolve() if manifest else rec_manifest
+    splits_p = Path(splits_dir).resolve() if splits_dir else rec_splits
+    target = audit_dir / DB_NAME
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{DB_NAME}.", suffix=".tmp", dir=audit_dir)
+    os.close(fd)
+    os.unlink(tmp_name)  # duckdb creates the file itself
+    tmp = Path(tmp_name)
+    try:
+        con = duckdb.connect(str(tmp))
+        try:
+            _create_objects(con, audit_dir, parts, manifest_p, splits_p, label_map)
+            con.execute("CHECKPOINT")
+        finally:
+            con.close()
+        os.replace(tmp, target)
+    finally:
+        for p in (tmp, Path(str(tmp) + ".wal")):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+    return target
+
+
+def _create_objects(con: Any, audit_dir: Path, parts: Mapping[str, list[Path]],
+                    manifest: Path | None, splits_dir: Path | None, label_map: LabelMap) -> None:
+    for t in AUDIT_TABLES:
+        if not parts[t]:
+            continue
+        src = f"read_parquet({_sql_str(str(audit_dir / t) + '/*.parquet')})"
+        if t == "ambiguity":
+            kind_case = " ".join(f"WHEN {_sql_str(k)} THEN {i}" for i, k in
+                                 enumerate(_AMBIGUITY_KINDS))
+            split_case = " ".join(f"WHEN {_sql_str(s)} THEN {i}" for i, s in enumerate(SPLITS))
+            body = (f"SELECT CAST(row_number() OVER (ORDER BY score DESC, CASE kind {kind_case} "
+                    f"ELSE 99 END, CASE split {split_case} ELSE 99 END, split, file_name) AS "
+                    f"INTEGER) AS rank, * EXCLUDE (rank) FROM {src}")
+        elif t == "thresholds":
+            body = f"SELECT DISTINCT * FROM {src}"
+        else:
+            body = f"SELECT * FROM {src}"
+        con.execute(f"CREATE VIEW {t} AS {body}")
+    con.execute("CREATE TABLE labels (label_index INTEGER, label VARCHAR, name VARCHAR, "
+                "label_group VARCHAR, is_action BOOLEAN)")
+    con.executemany("INSERT INTO labels VALUES (?, ?, ?, ?, ?)",
+                    [[lab.index, lab.code, lab.name, lab.group, lab.is_action]
+                     for lab in label_map.labels])
+    has_manifest = manifest is not None and manifest.is_file()
+    if has_manifest:
+        con.execute(f"CREATE VIEW manifest AS SELECT * FROM read_parquet({_sql_str(str(manifest))})")
+    else:  # an empty manifest with the join columns, so the joined views still open
+        con.execute("CREATE VIEW manifest AS SELECT NULL::VARCHAR AS split, NULL::VARCHAR AS "
+                    "file_name, NULL::VARCHAR AS source_video_id, NULL::VARCHAR AS sha256, "
+                    "NULL::BIGINT AS dup_group, NULL::BOOLEAN AS keep, NULL::VARCHAR[] AS issues "
+                    "WHERE false")
+    split_files = [splits_dir / f"{s}.parquet" for s in SPLITS] if splits_dir else []
+    split_files = [p for p in split_files if p.is_file()]
+    if split_files:
+        import pyarrow.parquet as pq
+
+        lst = ", ".join(_sql_str(str(p)) for p in split_files)
+        have = {n for p in split_files for n in pq.read_schema(p).names}
+        # the columns the canned queries use, as NULL where a split table lacks them
+        extra = "".join(f", NULL::{t} AS {c}" for c, t in (
+            ("source_video_id", "VARCHAR"), ("sha256", "VARCHAR"), ("dup_group", "BIGINT"))
+            if c not in have)
+        con.execute(f"CREATE VIEW splits AS SELECT *{extra} FROM read_parquet([{lst}], "
+                    "union_by_name = true)")
+    else:
+        con.execute("CREATE VIEW splits AS SELECT split, file_name, NULL::VARCHAR AS "
+                    "source_video_id, NULL::VARCHAR AS sha256, NULL::BIGINT AS dup_group "
+                    "FROM image_scores")
+    mcols = "m.issues, m.dup_group, m.keep, m.source_video_id, m.sha256"
+    con.execute(f"CREATE VIEW image_scores_manifest AS SELECT i.*, {mcols} FROM image_scores i "
+                "LEFT JOIN manifest m USING (split, file_name)")
+    con.execute(f"CREATE VIEW ambiguity_manifest AS SELECT a.*, {mcols} FROM ambiguity a "
+                "LEFT JOIN manifest m USING (split, file_name)")
+    con.execute("CREATE VIEW label_scores_named AS SELECT l.label_index, l.name AS label_name, "
+                "s.* FROM label_scores s JOIN labels l USING (label)")
+    n_layout = sorted({int(_PART.fullmatch(p.name).group(2)) for ps in parts.values()
+                       for p in ps if _PART.fullmatch(p.name)})
+    info = [
+        ("audit_dir", str(audit_dir)),
+        ("manifest", str(manifest) if has_manifest else ""),
+        ("splits_dir", str(splits_dir) if splits_dir else ""),
+        ("shards", str(n_layout[0]) if n_layout else "1"),
+        ("parts", json.dumps({t: [p.name for p in ps] for t, ps in parts.items()})),
+        ("paths", "absolute; rebuild with `bddoia audit --rebuild-db --out AUDIT` after moving"),
+    ]
+    con.execute("CREATE TABLE audit_info (key VARCHAR, value VARCHAR)")
+    con.executemany("INSERT INTO audit_info VALUES (?, ?)", info)
+
+
+# ----------------------------------------------------------------------------- read-only queries
+
+
+def check_read_only(sql: str) -> list[str]:
+    """Split ``sql`` into statements and refuse any that is not read-only.
+
+    Returns:
+        The statements' texts.
+
+    Raises:
+        QueryRefusedError: an empty query, a parse error, or a writing/escaping statement.
+    """
+    import duckdb
+
+    try:
+        stmts = duckdb.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise QueryRefusedError(f"cannot parse the query: {_first_line(exc)}") from exc
+    if not stmts:
+        raise QueryRefusedError("empty query; give a SELECT statement or a canned query name")
+    st = duckdb.StatementType
+    out = []
+    for s in stmts:
+        text = s.query.strip()
+        kind = s.type
+        if kind in (st.SELECT, st.EXPLAIN):
+            if kind == st.EXPLAIN and re.search(r"\bANALY[SZ]E\b", text, re.I) and \
+                    not re.match(r"^\s*EXPLAIN\s+ANALY[SZ]E\s+(SELECT|WITH|FROM|\()", text, re.I):
+                raise QueryRefusedError(f"refused: {_short(text)!r} — EXPLAIN ANALYZE runs "
+                                        "the statement; only read-only statements are allowed")
+            out.append(text)
+            continue
+        if kind == st.PRAGMA:
+            m = re.match(r"^\s*PRAGMA\s+([A-Za-z_]+)", text, re.I)
+            if m and m.group(1).lower() in READ_ONLY_PRAGMAS and "=" not in text:
+                out.append(text)
+                continue
+        name = str(kind).split(".")[-1]
+        raise QueryRefusedError(
+            f"refused: {_short(text)!r} is a statement of type {name}; `bddoia query` opens the audit "
+            "read-only and runs only SELECT, EXPLAIN, SHOW, DESCRIBE and read-only PRAGMAs "
+            "(no INSERT/UPDATE/DELETE/CREATE/DROP/ATTACH/INSTALL/LOAD/COPY/SET). "
+            "Export with `--format csv > file.csv` instead"
+        )
+    return out
+
+
+def _short(text: str, n: int = 60) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def database_path(audit: str | Path) -> Path:
+    """``AUDIT/audit.duckdb`` for an audit folder (or the ``.duckdb`` file itself)."""
+    p = Path(audit)
+    db = p if p.suffix == ".duckdb" else p / DB_NAME
+    if not db.is_file():
+        raise ManifestError(f"{db}: audit database not found; run `bddoia audit` first (or "
+                            "`bddoia audit --rebuild-db --out AUDIT` to rebuild it)")
+    return db
+
+
+def connect_read_only(audit: str | Path) -> Any:
+    """A read-only, sandboxed DuckDB connection to an audit database.
+
+    File access is limited to the folders its views read; extensions never auto-load; the
+    configuration is locked so a query cannot undo this.
+    """
+    import duckdb
+
+    db = database_path(audit)
+    # A fresh in-memory instance with the file attached READ_ONLY: independent of any other
+    # connection to the same file in this process (DuckDB caches instances per file).
+    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
+                                             "autoload_known_extensions": False})
+    try:
+        con.execute(f"ATTACH {_sql_str(str(db.resolve()))} AS audit (READ_ONLY)")
+        con.execute("USE audit")
+    except duckdb.Error as exc:
+        con.close()
+        raise ManifestError(f"{db}: cannot open the audit database ({_first_line(exc)}); "
+                            "rebuild it with `bddoia audit --rebuild-db --out AUDIT`") from exc
+    info = dict(con.execute("SELECT key, value FROM audit_info").fetchall())
+    allowed = [info.get("audit_dir") or str(db.parent.resolve())]
+    if info.get("manifest"):
+        allowed.append(str(Path(info["manifest"]).parent))
+    if info.get("splits_dir"):
+        allowed.append(info["splits_dir"])
+    allowed = [a.rstrip("/") + "/" for a in allowed]
+    con.execute("SET allowed_directories = ?", [allowed])
+    con.execute("SET enable_external_access = false")
+    con.execute("SET lock_configuration = true")
+    return con
+
+
+def run_query(audit: str | Path, sql: str,
+              params: Mapping[str, Any] | Sequence[Any] | None = None) -> Any:
+    """Run read-only ``sql`` on an audit database; returns the last statement's DataFrame.
+
+    Args:
+        audit: the audit folder or its ``audit.duckdb``.
+        sql: one or more read-only statements.
+        params: values for ``$name`` (a mapping) or ``?`` (a sequence) placeholders of the last
+            statement.
+
+    Raises:
+        QueryRefusedError: a statement that is not read-only.
+        ManifestError: no database, or a query error (message from DuckDB).
+    """
+    import duckdb
+
+    stmts = check_read_only(sql)
+    con = connect_read_only(audit)
+    try:
+        for s in stmts[:-1]:
+            con.execute(s)
+        rel = con.execute(stmts[-1], params if params else None)
+        return rel.df()
+    except duckdb.Error as exc:
+        msg = _first_line(exc)
+        hint = ""
+        if "No files found" in msg or ("does not exist" in msg.lower() and "file" in msg.lower()):
+            hint = "; the audit folder may have moved: `bddoia audit --rebuild-db --out AUDIT`"
+        raise ManifestError(f"query failed: {msg}{hint}") from exc
+    finally:
+        con.close()
+
+
+def canned_queries() -> dict[str, Path]:
+    """``{name: path}`` of ``reports/sql/*.sql``."""
+    return {p.stem: p for p in sorted(SQL_DIR.glob("*.sql"))}
+
+
+def canned_description(path: Path) -> str:
+    """The first comment line of a canned query (its one-line description)."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("--"):
+            return line.lstrip("- ").strip()
+    return ""

@@ -1,0 +1,136 @@
+"""The audit database and `bddoia query`: views, read-only access, refusals, canned queries."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import duckdb
+import pytest
+from click.testing import CliRunner
+from test_audit import config, fake_predictor, fake_scorer_factory, make_audit_fixture
+
+from bddoia_tools.cli import cli
+from pipelines import audit as A
+from reports import db as D
+
+
+@pytest.fixture(scope="module")
+def audit_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("q")
+    make_audit_fixture(root)
+    A.run_audit(config(root), predictor=fake_predictor, scorer_factory=fake_scorer_factory)
+    return root / "audit"
+
+
+def test_views_open_read_only_from_another_cwd(audit_dir, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # views hold absolute paths
+    con = duckdb.connect(str(audit_dir / "audit.duckdb"), read_only=True)
+    names = {r[0] for r in
+             con.execute("SELECT table_name FROM information_schema.tables").fetchall()}
+    assert set(A.TABLES) | {"manifest", "splits", "labels", "image_scores_manifest",
+                            "ambiguity_manifest", "label_scores_named", "audit_info"} <= names
+    assert con.execute("SELECT count(*) FROM label_scores").fetchone()[0] == 36 * 25
+    # the manifest join: the rule-violation image carries the clean step's issue
+    issues = con.execute("SELECT issues FROM image_scores_manifest WHERE file_name = "
+                         "'train0004.png'").fetchone()[0]
+    assert issues == ["inconsistent_labels"]
+    with pytest.raises(duckdb.Error, match="read-only"):
+        con.execute("CREATE TABLE x (a INTEGER)")
+    con.close()
+
+
+@pytest.mark.parametrize("name", sorted(D.canned_queries()))
+def test_every_canned_query_returns_rows(audit_dir, name):
+    sql = D.canned_queries()[name].read_text()
+    df = D.run_query(audit_dir, sql)
+    assert len(df) > 0
+    # and the plain-duckdb way (`duckdb AUDIT/audit.duckdb < reports/sql/NAME.sql`)
+    con = duckdb.connect(str(audit_dir / "audit.duckdb"), read_only=True)
+    assert len(con.execute(sql).fetchall()) == len(df)
+    con.close()
+
+
+def test_canned_query_numbers(audit_dir):
+    rw = D.run_query(audit_dir, D.canned_queries()["reweighting_summary"].read_text())
+    total = rw[rw["rule"] == "ALL"].iloc[0]
+    assert (int(total["n"]), float(total["mean_weight"])) == (16, 1.0)
+    leak = D.run_query(audit_dir, D.canned_queries()["leakage_check"].read_text())
+    assert list(leak["status"]) == ["ok"] * 4
+    assert list(leak["shared"]) == ["dup_group", "file_name", "sha256", "source_video_id"]
+
+
+@pytest.mark.parametrize("sql", [
+    "INSERT INTO labels VALUES (99, 'X', 'x', 'action', true)",
+    "UPDATE labels SET name = 'x'",
+    "DELETE FROM labels",
+    "CREATE TABLE t (a INTEGER)",
+    "DROP VIEW ambiguity",
+    "ATTACH 'other.duckdb' AS o",
+    "INSTALL httpfs",
+    "LOAD httpfs",
+    "COPY labels TO 'out.csv'",
+    "PRAGMA enable_profiling",
+    "PRAGMA threads = 1",
+    "SET threads = 1",
+    "SELECT 1; DROP VIEW ambiguity",
+])
+def test_query_refuses_writes(audit_dir, sql):
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), sql])
+    assert r.exit_code == 1, r.output
+    assert r.output.startswith("Error: refused: ")
+    assert "read-only" in r.output
+
+
+def test_query_sandbox_blocks_other_files(audit_dir):
+    with pytest.raises(D.ManifestError, match="disabled by configuration"):
+        D.run_query(audit_dir, "SELECT * FROM read_csv('/etc/hostname')")
+
+
+def test_parameters_are_bound_not_formatted(audit_dir):
+    df = D.run_query(audit_dir, "SELECT count(*) AS n FROM ambiguity WHERE kind = $k",
+                     {"k": "rule_violation"})
+    assert int(df["n"][0]) == 1
+    evil = D.run_query(audit_dir, "SELECT count(*) AS n FROM labels WHERE label = $k",
+                       {"k": "A0'; DROP VIEW ambiguity; --"})
+    assert int(evil["n"][0]) == 0
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "SELECT label FROM labels WHERE "
+                                 "label_index = $i", "--param", "i=3", "--format", "csv"])
+    assert r.exit_code == 0 and r.output == "label\nA3\n"
+
+
+def test_cli_canned_name_list_and_errors(audit_dir, tmp_path):
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "--list"])
+    assert r.exit_code == 0 and "leakage_check" in r.output
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "leakage_check"])
+    assert r.exit_code == 0 and "source_video_id" in r.output
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "no_such_query"])
+    assert r.exit_code == 1 and "neither SQL nor a canned query" in r.output
+    r = CliRunner().invoke(cli, ["query", str(tmp_path), "SELECT 1"])
+    assert r.exit_code == 1 and "audit database not found" in r.output
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "SELECT nope FROM labels"])
+    assert r.exit_code == 1 and r.output.startswith("Error: query failed: Binder Error")
+
+
+def test_rebuild_db_after_move(audit_dir, tmp_path):
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(audit_dir, moved)
+    r = CliRunner().invoke(cli, ["audit", "--rebuild-db", "--out", str(moved)])
+    assert r.exit_code == 0, r.output
+    info = dict(D.run_query(moved, "SELECT key, value FROM audit_info").values.tolist())
+    assert info["audit_dir"] == str(moved.resolve())
+
+
+def test_query_never_imports_torch(audit_dir):
+    code = ("import sys; from bddoia_tools.cli import main; sys.argv = ['bddoia', 'query', "
+            f"{str(audit_dir)!r}, 'SELECT 1 AS one'];\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).parent)})
+    assert r.returncode == 0, r.stderr
+    assert "one" in r.stdout
