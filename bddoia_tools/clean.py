@@ -42,7 +42,6 @@ from bddoia_tools.oia_format import Dataset, Record, read_dataset, unsafe_path_r
 from bddoia_tools.rules import RuleConfig, describe_violation, label_counts, learn_rules, violations
 from bddoia_tools.schema import (
     DROPPING_ISSUES,
-    IMAGE_SIZE,
     ISSUE_CODES,
     MANIFEST_COLUMNS,
     SPLITS,
@@ -110,8 +109,10 @@ class CleanConfig:
     root: Path | None
     images_dir: Path | None = None
     annotations_dir: Path | None = None
-    #: (width, height) every image must have, or None to accept any size (``--expected-size any``).
-    expected_size: tuple[int, int] | None = IMAGE_SIZE
+    #: (width, height) every image must have; None accepts any size (``--expected-size any``);
+    #: "auto" takes the most common size among the decodable images (1280x720 on the released
+    #: data; whatever ``bddoia synth --size`` made on synthetic data), ties to the larger area.
+    expected_size: tuple[int, int] | str | None = "auto"
     near: NearDupConfig = field(default_factory=NearDupConfig)
     rules: RuleConfig = field(default_factory=RuleConfig)
     #: Header pixel count above which an image is refused undecoded (decompression bombs).
@@ -125,7 +126,8 @@ class CleanConfig:
             "root": str(Path(self.root).resolve()) if self.root is not None else None,
             "images_dir": str(ds.layout.images_dir.resolve()),
             "annotations_dir": str(ds.layout.annotations_dir.resolve()),
-            "expected_size": list(self.expected_size) if self.expected_size else "any",
+            "expected_size": (list(self.expected_size) if isinstance(self.expected_size, tuple)
+                              else self.expected_size or "any"),
             "near": {k: (list(v) if isinstance(v, tuple) else v)
                      for k, v in asdict(self.near).items()},
             "rules": asdict(self.rules),
@@ -246,22 +248,33 @@ def summary_counts(manifest: pd.DataFrame, splits: Sequence[str]) -> dict[str, A
 # ----------------------------------------------------------------------------- helpers
 
 
-def _parse_size(text: str | None) -> tuple[int, int] | None:
-    """``"1280x720"`` -> (1280, 720); ``"any"``/None -> None."""
+def _parse_size(text: str | None) -> tuple[int, int] | str | None:
+    """``"1280x720"`` -> (1280, 720); ``"any"``/None -> None; ``"auto"`` -> "auto"."""
     if text is None or text.strip().lower() == "any":
         return None
+    if text.strip().lower() == "auto":
+        return "auto"
     from bddoia_tools.errors import ConfigError
 
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise ConfigError(f"--expected-size {text!r}: use WxH (e.g. 1280x720) or 'any'") from None
+        raise ConfigError(f"--expected-size {text!r}: use WxH (e.g. 1280x720), 'auto' or 'any'") from None
     if w <= 0 or h <= 0:
         raise ConfigError(f"--expected-size {text!r}: width and height must be positive")
     return (w, h)
 
 
 parse_size = _parse_size
+
+
+def modal_size(probes: Sequence[ImageProbe | None]) -> tuple[int, int] | None:
+    """The most common (width, height) among decodable images; ties to the larger area."""
+    sizes = Counter((p.width, p.height) for p in probes
+                    if p is not None and not p.error and p.width and p.height)
+    if not sizes:
+        return None
+    return max(sizes, key=lambda wh: (sizes[wh], wh[0] * wh[1], wh))
 
 
 def _is_placeholder(file_name: str) -> bool:
@@ -350,6 +363,11 @@ def clean(
                     for i in range(len(paths)) if probes[i].warnings}  # type: ignore[union-attr]
 
         # --- image codes
+        expected = cfg.expected_size
+        if expected == "auto":
+            expected = modal_size(probes)
+            if expected is not None:
+                say(f"Expected image size (most common): {expected[0]}x{expected[1]}")
         for r, fid in zip(recs, file_of, strict=True):
             if fid is None:
                 continue
@@ -357,8 +375,8 @@ def clean(
             assert pr is not None
             if pr.error:
                 r.flag(pr.error, pr.detail)
-            elif cfg.expected_size and (pr.width, pr.height) != tuple(cfg.expected_size):
-                ew, eh = cfg.expected_size
+            elif expected and (pr.width, pr.height) != tuple(expected):
+                ew, eh = expected
                 r.flag(Issue.BAD_SIZE, f"image is {pr.width}x{pr.height}, expected {ew}x{eh} "
                        "(pass --expected-size any to accept every size)")
 
@@ -402,6 +420,7 @@ def clean(
         meta = provenance(COMMAND, stored, input_hash)
         report = _report(manifest, duplicates, rules_out, counts_before, counts_after, ds,
                          warnings, stored, groups)
+        report["thresholds"]["expected_size_used"] = list(expected) if expected else "any"
         write_parquet(out / MANIFEST_FILE, manifest, meta, MANIFEST_SCHEMA)
         write_parquet(out / DUPLICATES_FILE, duplicates, meta, DUPLICATES_SCHEMA)
         write_json_atomic(out / REPORT_FILE, {"provenance": meta, **report})

@@ -26,14 +26,14 @@ import contextlib
 import hashlib
 import os
 import struct
-import sys
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
+from bddoia_tools.parallel import pool_context
 
 #: Thumbnail (width, height) kept per image for verification: 96×54 grayscale = 5.2 KB, so
 #: 25,000 images hold 130 MB. Large enough that a car at 1280×720 still spans several pixels.
@@ -352,19 +352,6 @@ def pixel_hash_file(path: str | Path) -> str | None:
 # ----------------------------------------------------------------------------- many files
 
 
-def _pool_context():
-    """forkserver: workers start from a clean process (forking a parent that already ran
-    OpenCV's thread pool can deadlock). forkserver and spawn re-import ``__main__`` from its
-    file, so a ``__main__`` without one (``python -``, a REPL) gets plain fork; spawn where
-    fork does not exist."""
-    if not hasattr(os, "fork"):
-        return get_context("spawn")
-    main_file = getattr(sys.modules.get("__main__"), "__file__", None)
-    if main_file is None or not os.path.isfile(main_file):
-        return get_context("fork")
-    return get_context("forkserver")
-
-
 def _worker_init() -> None:
     _capture(per_call=False)
     import cv2
@@ -392,5 +379,5 @@ def probe_files(
         for t in tasks:
             yield _probe_task(t)
         return
-    with _pool_context().Pool(n, initializer=_worker_init) as pool:
+    with pool_context().Pool(n, initializer=_worker_init) as pool:
         yield from pool.imap(_probe_task, tasks, chunksize=chunksize)

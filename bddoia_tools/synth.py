@@ -47,10 +47,8 @@ a seed derived from ``(seed, index)``, so the output is byte-identical for any `
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import shutil
-import sys
 import tempfile
 import time
 from collections import Counter
@@ -64,6 +62,7 @@ import pyarrow as pa
 from bddoia_tools.errors import BddoiaError, ConfigError, OutputExistsError
 from bddoia_tools.labels import LABEL_CODES, N_ACTIONS
 from bddoia_tools.oia_format import IMAGE_DIR_NAME, write_raw_split
+from bddoia_tools.parallel import pool_context
 from bddoia_tools.progress import progress
 from bddoia_tools.schema import SPLITS, Issue
 from bddoia_tools.synth_render import (
@@ -603,9 +602,7 @@ def _render_all(items: list[Item], data_dir: Path, size: tuple[int, int], worker
                                 enabled=show_progress))
         finally:
             cv2.setNumThreads(threads)  # leave the caller's OpenCV as it was
-    method = "fork" if "fork" in mp.get_all_start_methods() and sys.platform != "darwin" else None
-    ctx = mp.get_context(method)
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(data_dir), size)) as pool:
+    with pool_context().Pool(workers, initializer=_init_worker, initargs=(str(data_dir), size)) as pool:
         res = pool.imap_unordered(_write_one, todo, chunksize=8)
         return sum(progress(res, total=len(todo), desc="synth", unit="img",
                             enabled=show_progress))

@@ -537,3 +537,23 @@ def test_against_synth_truth_400(tmp_path):
     assert r["mismatched"] == {}
     assert r["missed"] == [] and r["dup_pairs"] == 36
     assert r["hard_flagged"] == 0 and r["hard"] == 10
+
+
+def test_modal_size_auto_expected_size():
+    from bddoia_tools.clean import modal_size, parse_size
+    from bddoia_tools.imaging import ImageProbe
+
+    def probe(w, h, error=None):
+        p = ImageProbe.__new__(ImageProbe)
+        object.__setattr__(p, "width", w)
+        object.__setattr__(p, "height", h)
+        object.__setattr__(p, "error", error)
+        return p
+
+    probes = [probe(320, 180), probe(320, 180), probe(160, 90), None,
+              probe(1280, 720, error="corrupt_image")]
+    assert modal_size(probes) == (320, 180)
+    assert modal_size([probe(10, 10), probe(20, 20)]) == (20, 20)  # tie -> larger area
+    assert modal_size([None]) is None
+    assert parse_size("auto") == "auto" and parse_size("any") is None
+    assert parse_size("640x360") == (640, 360)

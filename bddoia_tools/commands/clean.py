@@ -39,8 +39,9 @@ def _size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, 
               default=None, help="Image folder, if not ROOT/data or beside the JSONs.")
 @click.option("--annotations", "annotations_dir", type=click.Path(file_okay=False, path_type=Path),
               default=None, help="Folder of the *_25k_images_*.json files, if not ROOT.")
-@click.option("--expected-size", default="1280x720", show_default=True, callback=_size,
-              metavar="WxH|any", help="Image size every record must have (bad_size otherwise).")
+@click.option("--expected-size", default="auto", show_default=True, callback=_size,
+              metavar="WxH|auto|any", help="Image size every record must have (bad_size "
+              "otherwise); auto = the most common size (1280x720 on the released data).")
 @click.option("--near-threshold", type=click.FloatRange(min=0), default=_NEAR.block_threshold,
               show_default=True, help="Largest block difference (z-scored thumbnails) for a "
               "verified near duplicate; lower is stricter. See docs/CLEAN.md.")
