@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/bddoia demo --out $(OUT)
+	$(VENV)/bin/bddoia demo --out $(OUT) --force
 
 test: $(STAMP)
 	$(PY) -m pytest -q

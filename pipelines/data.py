@@ -27,7 +27,9 @@ from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS, LabelMap
 from bddoia_tools.schema import SPLITS
 from bddoia_tools.tables import read_parquet_meta, read_table
 
-SPLIT_COLUMNS = ("split", "file_name", "image_path", "actions", "reasons", "sha256")
+#: The subset of the split-table columns (bddoia_tools.splits.SPLIT_COLUMNS) that training reads;
+#: fewer than the full contract, so a table from another tool with these columns also works.
+TRAIN_COLUMNS = ("split", "file_name", "image_path", "actions", "reasons", "sha256")
 BOX_COLUMNS = ("split", "file_name", "x1", "y1", "x2", "y2", "score")
 TRANSFORMS = ("brightness", "contrast", "colour", "noise", "hflip")
 #: Conventional AG (DESIGN §7): each transform with probability 0.5, mild enough that a red
@@ -85,7 +87,7 @@ def load_split(splits_dir: str | Path, split: str) -> SplitData:
         raise ConfigError(f"unknown split {split!r}; choose one of {SPLITS}")
     d = Path(splits_dir)
     path = d / f"{split}.parquet"
-    df = read_table(path, f"{split} split table", SPLIT_COLUMNS)
+    df = read_table(path, f"{split} split table", TRAIN_COLUMNS)
     meta = read_parquet_meta(path)
     root = (meta.get("config") or {}).get("root")
     root_p = Path(root) if root else d.parent
