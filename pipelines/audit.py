@@ -762,7 +762,8 @@ def inconsistent_label_flags(manifest: Any) -> dict[tuple[str, str], tuple[str, 
         issues = list(row.issues) if row.issues is not None else []
         if code not in issues:
             continue
-        details = list(getattr(row, "details", None) or [])
+        raw = getattr(row, "details", None)  # a numpy array when read from Parquet
+        details = list(raw) if raw is not None else []
         text = " ".join(d for d in details if str(d).startswith(code))
         out[(str(row.split), str(row.file_name))] = tuple(dict.fromkeys(_CODE.findall(text)))
     return out

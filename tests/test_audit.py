@@ -418,3 +418,18 @@ def test_tiny_checkpoint_audit_exact_schemas(tmp_path):
     r = CliRunner().invoke(cli, ["audit", "--checkpoint", run.best_checkpoint, str(splits),
                                  "--out", str(out)])
     assert r.exit_code == 1 and "pass --force" in r.output
+
+
+def test_inconsistent_label_flags_reads_parquet_arrays(tmp_path):
+    # Parquet gives list columns back as numpy arrays; `array or []` used to raise.
+    import numpy as np
+    import pandas as pd
+
+    from pipelines.audit import inconsistent_label_flags
+
+    m = pd.DataFrame({
+        "split": ["train", "train"], "file_name": ["a.jpg", "b.jpg"],
+        "issues": [np.array(["inconsistent_labels"], dtype=object), np.array([], dtype=object)],
+        "details": [np.array(["inconsistent_labels: breaks rule R3 => A1"], dtype=object), None],
+    })
+    assert inconsistent_label_flags(m) == {("train", "a.jpg"): ("R3", "A1")}

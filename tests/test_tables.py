@@ -49,3 +49,12 @@ def test_ensure_writable(tmp_path):
     with pytest.raises(OutputExistsError, match="--force"):
         ensure_writable(tmp_path / "o", force=False)
     assert ensure_writable(tmp_path / "o", force=True) == tmp_path / "o"
+
+
+def test_outputs_have_normal_permissions(tmp_path):
+    import os
+
+    write_json_atomic(tmp_path / "x.json", {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "x.json").stat().st_mode & 0o777 == 0o666 & ~mask
