@@ -18,8 +18,17 @@ from bddoia_tools.errors import BddoiaError
 
 #: command name -> "module:attribute". Keep in the order of the pipeline.
 COMMANDS: dict[str, str] = {
+    "demo": "bddoia_tools.commands.demo:demo",
     "inspect": "bddoia_tools.commands.inspect:inspect",
     "synth": "bddoia_tools.commands.synth:synth",
+    "clean": "bddoia_tools.commands.clean:clean",
+    "splits": "bddoia_tools.commands.splits:splits",
+    "train": "bddoia_tools.commands.train:train",
+    "evaluate": "bddoia_tools.commands.evaluate:evaluate",
+    "audit": "bddoia_tools.commands.audit:audit",
+    "query": "bddoia_tools.commands.query:query",
+    "explain": "bddoia_tools.commands.explain:explain",
+    "report": "bddoia_tools.commands.report:report",
 }
 
 
@@ -53,9 +62,14 @@ def cli() -> None:
     """bddoia: clean, split, train, audit and report on BDD-OIA.
 
     \b
-    A typical run on a copy of BDD-OIA (or on `bddoia synth` output):
+    The whole method on synthetic data, on a CPU:
+      bddoia demo --out demo_out
+    A run on a copy of BDD-OIA (or on `bddoia synth` output):
       bddoia clean ROOT --out OUT
       bddoia splits OUT
+      bddoia train OUT/splits --out RUN
+      bddoia audit --checkpoint RUN/best.pt OUT/splits --out AUDIT
+      bddoia report AUDIT --out REPORT
     Every command has --help with an example.
     """
 
