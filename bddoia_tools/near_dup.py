@@ -332,12 +332,12 @@ def verify_pairs(
     if n <= 1 or len(pairs) < 4 * chunk:
         return np.array([pair_score(thumbs[i], thumbs[j], cfg, stop_below) for i, j in pairs],
                         dtype=np.float64)
-    from bddoia_tools.imaging import _pool_context
+    from bddoia_tools.parallel import pool_context
 
     shape = tuple(thumbs[pairs[0][0]].shape)
     out: list[float] = []
     per_round = chunk * n * 8  # pairs in flight at once: bounds the memory of pickled thumbs
-    with _pool_context().Pool(n) as pool:
+    with pool_context().Pool(n) as pool:
         for r in range(0, len(pairs), per_round):
             part = pairs[r : r + per_round]
             tasks = [

@@ -165,3 +165,18 @@ def test_stop_below_gives_the_same_decision():
     for x, y in ((a, b), (a, c)):
         full, fast = pair_score(x, y), pair_score(x, y, stop_below=thr)
         assert (full <= thr) == (fast <= thr) and fast >= full
+
+
+def test_verify_pairs_pool_equals_serial():
+    # enough pairs to take the process-pool path (>= 4 * chunk)
+    from bddoia_tools.near_dup import NearDupConfig, verify_pairs
+
+    rng = np.random.default_rng(0)
+    thumbs = [rng.integers(0, 255, (54, 96), dtype=np.uint8) for _ in range(40)]
+    ii = np.repeat(np.arange(40), 40)
+    jj = np.tile(np.arange(40), 40)
+    keep = ii < jj
+    ii, jj = ii[keep], jj[keep]
+    serial = verify_pairs(thumbs, ii, jj, NearDupConfig(), workers=1, chunk=16)
+    pooled = verify_pairs(thumbs, ii, jj, NearDupConfig(), workers=2, chunk=16)
+    assert len(serial) == len(ii) and np.array_equal(serial, pooled)
