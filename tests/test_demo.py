@@ -49,8 +49,8 @@ class _Srcs(HTMLParser):
             self.srcs.append(d["src"])
 
 
-@pytest.mark.slow
 def test_demo_end_to_end_small(tmp_path):
+    # ~6 s on 2 idle cores: part of the default suite, as CI should run the whole pipeline
     out = tmp_path / "demo"
     r = CliRunner().invoke(cli, ["demo", "--out", str(out), "--n", "200", "--epochs", "1",
                                  "--epochs-phase2", "1", "--explain", "2", "--workers", "2"])

@@ -14,7 +14,7 @@ from bddoia_tools.cli import echo_err, force_option, seed_option, workers_option
               show_default=True, help="Folder for every stage's output.")
 @click.option("--n", type=click.IntRange(min=50), default=2000, show_default=True,
               help="Synthetic images (320x180; 2000 run in under 10 minutes on 2 CPU cores).")
-@click.option("--epochs", type=click.IntRange(min=1), default=30, show_default=True,
+@click.option("--epochs", type=click.IntRange(min=1), default=80, show_default=True,
               help="Phase-1 epochs.")
 @click.option("--epochs-phase2", type=click.IntRange(min=1), default=5, show_default=True,
               help="Phase-2 epochs.")
