@@ -29,15 +29,17 @@ def _alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def output_lock(out: str | Path, command: str) -> Iterator[Path]:
-    """Hold ``OUT/.bddoia.lock`` for the duration of the block.
+def output_lock(out: str | Path, command: str, name: str = LOCK_NAME) -> Iterator[Path]:
+    """Hold ``OUT/<name>`` (default ``.bddoia.lock``) for the duration of the block.
+
+    Runs that may share a folder on purpose (the shards of one audit) pass a name of their own.
 
     Raises:
         LockError: another live process holds the folder.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / LOCK_NAME
+    path = out / name
     info = {"pid": os.getpid(), "host": socket.gethostname(), "command": command}
     for _ in range(2):
         try:

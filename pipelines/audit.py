@@ -1239,6 +1239,9 @@ def run_audit(
 ) -> AuditResult:
     """Audit a checkpoint on the splits and write the six tables and ``audit.duckdb``.
 
+    The output folder is locked while the audit runs (one lock per shard, so the shards of one
+    audit may write into one folder at once, but a second run of the same shard is refused).
+
     Args:
         config: the resolved configuration.
         predictor: returns predictions for a split table (default: ``pipelines.predict.predict``
@@ -1252,6 +1255,21 @@ def run_audit(
         BddoiaError subclasses for unusable inputs (missing splits, a BCE checkpoint, existing
         outputs without ``force``).
     """
+    from bddoia_tools.locking import output_lock
+
+    i, n = config.shard
+    with output_lock(config.out, "audit", name=f".bddoia-audit-{i}-of-{n}.lock"):
+        return _run_audit(config, predictor=predictor, scorer_factory=scorer_factory,
+                          progress=progress)
+
+
+def _run_audit(
+    config: AuditConfig,
+    *,
+    predictor: Predictor | None,
+    scorer_factory: Callable[[str, Any, Any], VariantScorer] | None,
+    progress: Callable | None,
+) -> AuditResult:
     t0 = time.perf_counter()
     config.rules.validate()
     if not config.checkpoint.is_file() and predictor is None:

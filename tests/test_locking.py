@@ -30,3 +30,14 @@ def test_stale_lock_taken_over(tmp_path):
                                                   "command": "clean"}))
     with output_lock(tmp_path, "clean") as p:
         assert json.loads(p.read_text())["command"] == "clean"
+
+
+def test_named_locks_are_independent(tmp_path):
+    # the shards of one audit write into one folder at once; each holds its own lock
+    with (
+        output_lock(tmp_path, "audit", name=".a-0.lock"),
+        output_lock(tmp_path, "audit", name=".a-1.lock"),
+        pytest.raises(LockError),
+        output_lock(tmp_path, "audit", name=".a-0.lock"),
+    ):
+        pass
