@@ -1,0 +1,106 @@
+"""Runs killed with SIGKILL mid-way (issue 8): no partial file looks complete, and re-running
+(or ``--resume`` for train) finishes with the same result as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+BDDOIA = [sys.executable, "-m", "bddoia_tools"]
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    res = subprocess.run([*BDDOIA, *args], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res
+
+
+def kill_when(args: list[str], ready, timeout: float = 120.0) -> None:
+    """Start ``bddoia args`` in its own process group; SIGKILL the group once ``ready()``."""
+    proc = subprocess.Popen([*BDDOIA, *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    t0 = time.monotonic()
+    try:
+        while not ready():
+            if proc.poll() is not None:
+                pytest.fail(f"`bddoia {' '.join(args)}` ended before it could be interrupted")
+            if time.monotonic() - t0 > timeout:
+                pytest.fail("the run never reached the point to interrupt it")
+            time.sleep(0.01)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+def no_partial_outputs(folder: Path, names: list[str], reference: Path) -> None:
+    """Every output is either absent or complete (equal to the uninterrupted run's)."""
+    for name in names:
+        p = folder / name
+        if p.exists():
+            assert p.read_bytes() == (reference / name).read_bytes(), f"{p} is partial"
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth") / "s"
+    run("synth", str(root), "--n", "600", "--size", "320x180", "--seed", "3")
+    return root
+
+
+CLEAN_OUTPUTS = ["manifest.parquet", "duplicates.parquet", "clean_report.json"]
+
+
+def test_clean_killed_then_rerun_gives_identical_tables(synth_root, tmp_path):
+    ref = tmp_path / "ref"
+    run("clean", str(synth_root), "--out", str(ref))
+    out = tmp_path / "killed"
+    # kill while it works: once the lock exists, i.e. inside the run, before any table
+    kill_when(["clean", str(synth_root), "--out", str(out)],
+              lambda: (out / ".bddoia.lock").exists())
+    no_partial_outputs(out, CLEAN_OUTPUTS, ref)
+    run("clean", str(synth_root), "--out", str(out), "--force")  # takes over the stale lock
+    for name in ("manifest.parquet", "duplicates.parquet"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes()
+    assert not (out / ".bddoia.lock").exists()
+
+
+@pytest.fixture(scope="module")
+def toy_splits(tmp_path_factory) -> Path:
+    from test_train import make_toy
+
+    return make_toy(tmp_path_factory.mktemp("toy"))
+
+
+TRAIN_ARGS = ["--image-size", "96x64", "--epochs", "4", "--batch-size", "8", "--seed", "0",
+              "--torch-threads", "1", "--no-cache"]
+
+
+def test_train_killed_then_resume_equals_uninterrupted(toy_splits, tmp_path):
+    cols = ["epoch", "train_loss", "val_loss", "val_action_F1all"]
+    ref = tmp_path / "ref"
+    run("train", str(toy_splits), "--out", str(ref), *TRAIN_ARGS)
+    out = tmp_path / "killed"
+
+    def two_epochs_done() -> bool:
+        p = out / "metrics.parquet"
+        try:
+            return p.exists() and len(pd.read_parquet(p)) >= 2
+        except Exception:  # a reader racing the atomic rename sees the old or the new file
+            return False
+
+    kill_when(["train", str(toy_splits), "--out", str(out), *TRAIN_ARGS], two_epochs_done)
+    done = pd.read_parquet(out / "metrics.parquet")
+    assert 2 <= len(done) < 4
+    run("train", str(toy_splits), "--out", str(out), *TRAIN_ARGS, "--resume")
+    a = pd.read_parquet(ref / "metrics.parquet")[cols]
+    b = pd.read_parquet(out / "metrics.parquet")[cols]
+    pd.testing.assert_frame_equal(a, b)
