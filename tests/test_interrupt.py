@@ -46,7 +46,10 @@ def no_partial_outputs(folder: Path, names: list[str], reference: Path) -> None:
     for name in names:
         p = folder / name
         if p.exists():
-            assert p.read_bytes() == (reference / name).read_bytes(), f"{p} is partial"
+            if p.suffix == ".parquet":
+                assert same_table(p, reference / name, ignore_config=("out",)), f"{p} is partial"
+            else:
+                assert p.read_bytes() == (reference / name).read_bytes(), f"{p} is partial"
 
 
 @pytest.fixture(scope="module")
@@ -104,3 +107,35 @@ def test_train_killed_then_resume_equals_uninterrupted(toy_splits, tmp_path):
     a = pd.read_parquet(ref / "metrics.parquet")[cols]
     b = pd.read_parquet(out / "metrics.parquet")[cols]
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_audit_killed_then_rerun_gives_identical_tables(toy_splits, tmp_path):
+    run_dir = tmp_path / "run"
+    run("train", str(toy_splits), "--out", str(run_dir), "--image-size", "96x64", "--epochs", "2",
+        "--batch-size", "8", "--torch-threads", "1")
+    ckpt = str(run_dir / "best.pt")
+    ref = tmp_path / "ref"
+    run("audit", "--checkpoint", ckpt, str(toy_splits), "--out", str(ref))
+    out = tmp_path / "killed"
+    kill_when(["audit", "--checkpoint", ckpt, str(toy_splits), "--out", str(out)],
+              lambda: any(out.glob(".bddoia-audit-*.lock")))
+    parts = sorted(p.relative_to(ref) for p in ref.rglob("*.parquet"))
+    assert parts, "the reference audit wrote no tables"
+    no_partial_outputs(out, [str(p) for p in parts], ref)
+    run("audit", "--checkpoint", ckpt, str(toy_splits), "--out", str(out), "--force")
+    for p in parts:
+        assert same_table(out / p, ref / p, ignore_config=("out",)), p
+
+
+def same_table(a: Path, b: Path, ignore_config: tuple[str, ...] = ()) -> bool:
+    """Same rows, schema and provenance; ``config`` keys in ``ignore_config`` may differ."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    ta, tb = pq.read_table(a), pq.read_table(b)
+    ma, mb = (json.loads(t.schema.metadata[b"bddoia"]) for t in (ta, tb))
+    for m in (ma, mb):
+        for k in ignore_config:
+            m["config"].pop(k, None)
+    return ta.equals(tb) and ma == mb
