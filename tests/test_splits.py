@@ -20,10 +20,14 @@ from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+# ----------------------------------------------------------------------------- manifest builders
+# the schemas `bddoia clean` writes, so these tests feed splits exactly what clean makes
+from bddoia_tools.clean import DUPLICATES_SCHEMA as DUP_SCHEMA
+from bddoia_tools.clean import MANIFEST_SCHEMA
 from bddoia_tools.cli import cli
 from bddoia_tools.errors import ConfigError, ManifestError, OutputExistsError
 from bddoia_tools.labels import LABEL_CODES, N_ACTIONS, N_REASONS
-from bddoia_tools.schema import MANIFEST_COLUMNS, SPLITS
+from bddoia_tools.schema import SPLITS
 from bddoia_tools.splits import (
     SPLIT_COLUMNS,
     SplitConfig,
@@ -41,33 +45,6 @@ from bddoia_tools.splits import (
     stratification_matrix,
 )
 from bddoia_tools.tables import provenance, read_parquet_meta, write_parquet
-
-# ----------------------------------------------------------------------------- manifest builders
-
-MANIFEST_SCHEMA = pa.schema([
-    ("split", pa.string()),
-    ("file_name", pa.string()),
-    ("image_id", pa.int64()),
-    ("source_video_id", pa.string()),
-    ("actions", pa.list_(pa.int8())),
-    ("reasons", pa.list_(pa.int8())),
-    ("confuse", pa.int8()),
-    ("source", pa.string()),
-    ("sha256", pa.string()),
-    ("pixel_hash", pa.string()),
-    ("phash", pa.uint64()),
-    ("width", pa.int32()),
-    ("height", pa.int32()),
-    ("dup_group", pa.int64()),
-    ("keep", pa.bool_()),
-    ("issues", pa.list_(pa.string())),
-    ("details", pa.list_(pa.string())),
-])
-assert tuple(MANIFEST_SCHEMA.names) == MANIFEST_COLUMNS
-
-DUP_SCHEMA = pa.schema([("a_split", pa.string()), ("a_file", pa.string()),
-                        ("b_split", pa.string()), ("b_file", pa.string()),
-                        ("kind", pa.string()), ("distance", pa.float64())])
 
 ROOT = "/data/bddoia"
 
