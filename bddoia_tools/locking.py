@@ -38,6 +38,7 @@ def output_lock(out: str | Path, command: str, name: str = LOCK_NAME) -> Iterato
         LockError: another live process holds the folder.
     """
     out = Path(out)
+    created = not out.exists()  # a folder made only for the lock goes again if nothing is written
     out.mkdir(parents=True, exist_ok=True)
     path = out / name
     info = {"pid": os.getpid(), "host": socket.gethostname(), "command": command}
@@ -68,3 +69,6 @@ def output_lock(out: str | Path, command: str, name: str = LOCK_NAME) -> Iterato
     finally:
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
+        if created:
+            with contextlib.suppress(OSError):  # not empty: the run wrote something
+                out.rmdir()

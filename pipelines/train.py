@@ -342,7 +342,7 @@ def _prepare_out(out: Path, cfg: TrainConfig) -> None:
     if out.exists() and any(p.name != LOCK_NAME for p in out.iterdir()) and not cfg.force:
         raise OutputExistsError(f"{out} exists and is not empty; pass --force to overwrite it, "
                                 "--resume to continue it, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    # the folder itself is made by output_lock, which removes it again if the run fails early
     for name in ("best.pt", "last.pt", "metrics.parquet", "summary.json"):
         (out / name).unlink(missing_ok=True)
 

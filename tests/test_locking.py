@@ -41,3 +41,13 @@ def test_named_locks_are_independent(tmp_path):
         output_lock(tmp_path, "audit", name=".a-0.lock"),
     ):
         pass
+
+
+def test_failed_run_leaves_no_empty_folder(tmp_path):
+    out = tmp_path / "new"
+    with pytest.raises(RuntimeError), output_lock(out, "train"):
+        raise RuntimeError("bad input found after the lock was taken")
+    assert not out.exists()
+    with output_lock(out, "train"):
+        (out / "table.parquet").write_bytes(b"x")
+    assert (out / "table.parquet").exists() and not (out / LOCK_NAME).exists()
