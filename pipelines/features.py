@@ -7,13 +7,20 @@ and read by training epochs, evaluation and the audit.
 
 Layout::
 
-    CACHE_DIR/<extractor key>/spec.json         what the key stands for
-    CACHE_DIR/<extractor key>/index.parquet     item key -> (shard, row); written last
-    CACHE_DIR/<extractor key>/shard-00000.{global,local,boxes,mask}.npy
+    CACHE_DIR/<extractor key>/spec.json                 what the key stands for
+    CACHE_DIR/<extractor key>/shard-<id>.{global,local,boxes,mask}.npy
+    CACHE_DIR/<extractor key>/index-<id>.parquet        item key -> (shard, row); written last
 
 The item key is ``sha256(image sha256 | boxes bytes | transform | params)``; the extractor key
 hashes the extractor config and weights. A second run, phase 2 and the audit reuse the cache;
 new items (e.g. phase-2 augmented variants) go into a new shard.
+
+Every write adds a shard and an index file of its own, with a fresh random id, and never rewrites
+another's files. So several processes or machines (on a shared filesystem) can fill one cache at
+once, e.g. the shards of ``bddoia audit --shard i/n``: a reader takes the union of all index files
+(an item computed twice keeps its first entry; both are the same features). A writer killed
+mid-way leaves shard files without an index, which readers never see. A cache written by an
+earlier version (one ``index.parquet``, ``shard-00000``) is still read.
 """
 
 from __future__ import annotations
@@ -92,39 +99,56 @@ class FeatureCache:
         self.key = key
         self.spec = spec
         self._index: pd.DataFrame | None = None
+        self._names: list[str] = []  # shard ids, in the order lookup() codes them
 
     # -- index ---------------------------------------------------------------------------
+    def _read_index(self, p: Path) -> pd.DataFrame:
+        try:
+            df = pd.read_parquet(p)
+        except Exception as exc:  # pyarrow raises several types
+            raise ManifestError(f"{p}: feature-cache index unreadable ({exc}); delete "
+                                f"{self.dir} to rebuild it") from exc
+        if p.name == "index.parquet":  # older layout: integer shard numbers
+            df["shard"] = [f"{int(x):05d}" for x in df["shard"]]
+        return df
+
     def index(self) -> pd.DataFrame:
+        """The union of every index file: ``key``, ``shard`` (id), ``row``."""
         if self._index is None:
-            p = self.dir / "index.parquet"
-            if p.is_file():
-                try:
-                    self._index = pd.read_parquet(p)
-                except Exception as exc:  # pyarrow raises several types
-                    raise ManifestError(f"{p}: feature-cache index unreadable ({exc}); delete "
-                                        f"{self.dir} to rebuild it") from exc
+            files = sorted(self.dir.glob("index-*.parquet")) if self.dir.is_dir() else []
+            legacy = self.dir / "index.parquet"
+            if legacy.is_file():
+                files.insert(0, legacy)
+            frames = [self._read_index(p) for p in files]
+            if frames:
+                idx = pd.concat(frames, ignore_index=True)
+                idx["shard"] = idx["shard"].astype(str)
+                idx = idx.drop_duplicates("key", keep="first").reset_index(drop=True)
             else:
-                self._index = pd.DataFrame({"key": pd.Series([], dtype=str),
-                                            "shard": pd.Series([], dtype="int32"),
-                                            "row": pd.Series([], dtype="int64")})
+                idx = pd.DataFrame({"key": pd.Series([], dtype=str),
+                                    "shard": pd.Series([], dtype=str),
+                                    "row": pd.Series([], dtype="int64")})
+            self._index = idx
+            self._names = sorted(set(idx["shard"]))
         return self._index
 
     def lookup(self, keys: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-        """``(shard, row)`` per key; ``-1`` where missing."""
+        """``(shard code, row)`` per key; ``-1`` where missing (codes index ``self._names``)."""
         idx = self.index()
+        code = {name: i for i, name in enumerate(self._names)}
         pos = dict(zip(idx["key"], zip(idx["shard"], idx["row"], strict=True), strict=True))
         shard = np.full(len(keys), -1, np.int64)
         row = np.full(len(keys), -1, np.int64)
         for i, k in enumerate(keys):
             hit = pos.get(k)
             if hit is not None:
-                shard[i], row[i] = hit
+                shard[i], row[i] = code[hit[0]], hit[1]
         return shard, row
 
-    def _shard_path(self, shard: int, name: str) -> Path:
-        return self.dir / f"shard-{shard:05d}.{name}.npy"
+    def _shard_path(self, shard: str, name: str) -> Path:
+        return self.dir / f"shard-{shard}.{name}.npy"
 
-    def _load_shard(self, shard: int) -> dict[str, np.ndarray]:
+    def _load_shard(self, shard: str) -> dict[str, np.ndarray]:
         out = {}
         for name in _ARRAYS:
             p = self._shard_path(shard, name)
@@ -136,24 +160,24 @@ class FeatureCache:
         return out
 
     def add(self, keys: Sequence[str], arrays: dict[str, np.ndarray]) -> None:
-        """Write a new shard with ``arrays`` for ``keys``, then the index (atomically)."""
+        """Write a new shard with ``arrays`` for ``keys``, then its own index file (atomically)."""
+        import uuid
+
         if not len(keys):
             return
         self.dir.mkdir(parents=True, exist_ok=True)
         if self.spec is not None and not (self.dir / "spec.json").exists():
             write_json_atomic(self.dir / "spec.json", self.spec)
-        idx = self.index()
-        shard = int(idx["shard"].max()) + 1 if len(idx) else 0
+        shard = uuid.uuid4().hex[:16]  # unique per write: concurrent writers never collide
         for name in _ARRAYS:
             final = self._shard_path(shard, name)
             tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp.npy")
             np.save(tmp, arrays[name])
             os.replace(tmp, final)
-        new = pd.DataFrame({"key": list(keys), "shard": np.full(len(keys), shard, np.int32),
+        new = pd.DataFrame({"key": list(keys), "shard": [shard] * len(keys),
                             "row": np.arange(len(keys), dtype=np.int64)})
-        idx = pd.concat([idx, new], ignore_index=True)
-        write_parquet(self.dir / "index.parquet", idx)
-        self._index = idx
+        write_parquet(self.dir / f"index-{shard}.parquet", new)
+        self._index = None  # re-read: other writers may have added shards meanwhile
 
     def gather(self, keys: Sequence[str]) -> CachedArrays:
         """All items of ``keys`` (all must be present) as in-memory arrays in that order."""
@@ -164,7 +188,7 @@ class FeatureCache:
         order = []
         for s in np.unique(shard):
             sel = np.nonzero(shard == s)[0]
-            arr = self._load_shard(int(s))
+            arr = self._load_shard(self._names[int(s)])
             rows = row[sel]
             for n in _ARRAYS:
                 parts[n].append(np.asarray(arr[n][rows]))

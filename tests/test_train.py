@@ -216,12 +216,14 @@ def test_bce_head_and_cached_frozen_path(toy, tmp_path):
 
     s = train(_cfg(toy, tmp_path / "bce", head="bce", freeze_backbone=True, epochs=2))
     assert s.cached_features
-    index = list((tmp_path / "cache").glob("*/index.parquet"))
-    assert len(index) == 1 and len(pd.read_parquet(index[0])) == 64 + 32
+    (key_dir,) = (tmp_path / "cache").glob("*/spec.json")
+    key_dir = key_dir.parent
+    rows = lambda: sum(len(pd.read_parquet(p)) for p in key_dir.glob("index-*.parquet"))  # noqa: E731
+    assert rows() == 64 + 32
     # a second run reuses the cache: no new shard
     train(_cfg(toy, tmp_path / "bce2", head="bce", freeze_backbone=True, epochs=1))
-    assert len(pd.read_parquet(index[0])) == 96
-    assert len(list(index[0].parent.glob("shard-*.global.npy"))) == 2  # train, val
+    assert rows() == 96
+    assert len(list(key_dir.glob("shard-*.global.npy"))) == 2  # train, val
 
 
 def test_phase2_sp_rw_ag(toy, tmp_path):

@@ -1,0 +1,56 @@
+"""The feature cache with several writers at once (sharded extraction, issue 8)."""
+
+import multiprocessing as mp
+
+import numpy as np
+import pandas as pd
+
+from bddoia_tools.tables import write_parquet
+from pipelines.features import FeatureCache
+
+
+def arrays(n: int, fill: float) -> dict[str, np.ndarray]:
+    return {"global": np.full((n, 2, 3, 4), fill, np.float16),
+            "local": np.full((n, 5, 6), fill, np.float16),
+            "boxes": np.full((n, 5, 4), fill, np.float32),
+            "mask": np.ones((n, 5), bool)}
+
+
+def test_two_writers_with_stale_indexes_lose_nothing(tmp_path):
+    a, b = FeatureCache(tmp_path, "k"), FeatureCache(tmp_path, "k")
+    a.index(), b.index()  # both read the (empty) index before either writes
+    a.add(["x1", "x2"], arrays(2, 1.0))
+    b.add(["y1"], arrays(1, 2.0))
+    a.add(["x3"], arrays(1, 3.0))
+    fresh = FeatureCache(tmp_path, "k")
+    got = fresh.gather(["y1", "x3", "x1"])
+    assert got.global_map[:, 0, 0, 0].tolist() == [2.0, 3.0, 1.0]
+    assert len(fresh.index()) == 4
+
+
+def _writer(args):
+    root, i = args
+    FeatureCache(root, "k").add([f"w{i}-{j}" for j in range(3)], arrays(3, float(i)))
+
+
+def test_concurrent_processes_fill_one_cache(tmp_path):
+    with mp.get_context("spawn").Pool(2) as pool:
+        pool.map(_writer, [(str(tmp_path), i) for i in range(6)])
+    c = FeatureCache(tmp_path, "k")
+    assert len(c.index()) == 18
+    got = c.gather([f"w{i}-1" for i in range(6)])
+    assert got.local[:, 0, 0].tolist() == [float(i) for i in range(6)]
+
+
+def test_killed_writer_leaves_nothing_visible_and_old_layout_reads(tmp_path):
+    d = tmp_path / "k"
+    d.mkdir()
+    np.save(d / "shard-deadbeef.global.npy", np.zeros((1, 2, 3, 4), np.float16))  # no index
+    # an index of the older layout: integer shard numbers, one index.parquet
+    for name, arr in arrays(1, 7.0).items():
+        np.save(d / f"shard-00000.{name}.npy", arr)
+    write_parquet(d / "index.parquet", pd.DataFrame({"key": ["old"], "shard": np.int32([0]),
+                                                     "row": np.int64([0])}))
+    c = FeatureCache(tmp_path, "k")
+    assert c.lookup(["old", "missing"])[0].tolist()[1] == -1
+    assert c.gather(["old"]).boxes[0, 0, 0] == 7.0
