@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "synth": "bddoia_tools.commands.synth:synth",
     "clean": "bddoia_tools.commands.clean:clean",
     "splits": "bddoia_tools.commands.splits:splits",
+    "features": "bddoia_tools.commands.features:features",
     "train": "bddoia_tools.commands.train:train",
     "evaluate": "bddoia_tools.commands.evaluate:evaluate",
     "audit": "bddoia_tools.commands.audit:audit",

@@ -1201,7 +1201,7 @@ def _check_outputs(out: Path, shard: tuple[int, int], force: bool) -> None:
                 other.unlink()
 
 
-def _write_subset_split(src: Path, df: Any, dst_dir: Path, split: str) -> Path:
+def write_subset_split(src: Path, df: Any, dst_dir: Path, split: str) -> Path:
     """Write the rows ``df`` of split table ``src`` (same schema and metadata) to ``dst_dir``."""
     import pyarrow.parquet as pq
 
@@ -1223,7 +1223,7 @@ def _default_predictor(config: AuditConfig, tmp: Path) -> Predictor:
         full = read_table(src, f"{split} split table")
         d = config.splits_dir
         if len(df) != len(full):  # a shard: predict only its rows, from a table of just those
-            d = _write_subset_split(src, df, tmp / f"{split}_subset", split)
+            d = write_subset_split(src, df, tmp / f"{split}_subset", split)
         return P.predict(config.checkpoint, d, split, cache_dir=cache,
                          batch_size=config.batch_size, device=config.device)
 

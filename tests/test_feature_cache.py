@@ -54,3 +54,35 @@ def test_killed_writer_leaves_nothing_visible_and_old_layout_reads(tmp_path):
     c = FeatureCache(tmp_path, "k")
     assert c.lookup(["old", "missing"])[0].tolist()[1] == -1
     assert c.gather(["old"]).boxes[0, 0, 0] == 7.0
+
+
+def test_sharded_extraction_fills_one_cache(tmp_path):
+    from click.testing import CliRunner
+    from test_train import _cfg, make_toy
+
+    from bddoia_tools.cli import cli
+    from pipelines.train import train
+
+    toy = make_toy(tmp_path / "toy")  # the splits folder
+    frozen = tmp_path / "frozen"
+    train(_cfg(toy, frozen, freeze_backbone=True, epochs=1, use_cache=False))
+    cache = tmp_path / "fc"
+    outs = []
+    for shard in ("0/2", "1/2"):
+        r = CliRunner().invoke(cli, ["features", "--checkpoint", str(frozen / "best.pt"),
+                                     str(toy), "--shard", shard,
+                                     "--cache-dir", str(cache)])
+        assert r.exit_code == 0, r.output
+        outs.append(r.output)
+    total = sum(len(pd.read_parquet(p)) for p in cache.glob("*/index-*.parquet"))
+    assert total == 64 + 32 + 32  # the two shards cover every image once
+    # a full pass now finds everything cached
+    r = CliRunner().invoke(cli, ["features", "--checkpoint", str(frozen / "best.pt"),
+                                 str(toy), "--cache-dir", str(cache)])
+    assert r.exit_code == 0 and "train shard 0/1: 64 images, 0 computed, 64 already cached" in r.output
+    # a trainable extractor has nothing to cache
+    live = tmp_path / "live"
+    train(_cfg(toy, live, epochs=1))
+    r = CliRunner().invoke(cli, ["features", "--checkpoint", str(live / "best.pt"),
+                                 str(toy), "--cache-dir", str(cache)])
+    assert r.exit_code == 1 and "not cached" in r.output

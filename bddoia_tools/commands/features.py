@@ -1,0 +1,58 @@
+"""`bddoia features`: fill the frozen-feature cache, one shard of the images per run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bddoia_tools.errors import ConfigError
+from bddoia_tools.schema import SPLITS
+
+
+def _shard(ctx: click.Context, param: click.Parameter, value: str):
+    from pipelines.audit import parse_shard
+
+    try:
+        return parse_shard(value)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
+
+
+@click.command("features")
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Checkpoint whose frozen extractor computes the features.")
+@click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--splits", default=",".join(SPLITS), show_default=True,
+              help="Comma-separated splits to extract.")
+@click.option("--shard", default="0/1", show_default=True, callback=_shard, metavar="I/N",
+              help="Extract only shard I of N (run I = 0..N-1 anywhere, into one cache).")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Feature cache folder (default: SPLITS_DIR/../feature_cache).")
+@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda:0.")
+def features(checkpoint: Path, splits_dir: Path, splits: str, shard: tuple[int, int],
+             cache_dir: Path | None, device: str) -> None:
+    """Compute and cache the frozen detector/backbone features of a shard of the images.
+
+    Several runs (processes or machines sharing the cache folder) can fill one cache at once;
+    `bddoia train`, `evaluate` and `audit` then read the features instead of the images.
+
+    \b
+    Example (four machines, one shared folder):
+      bddoia features --checkpoint runs/p1/best.pt out/splits --shard 0/4 --cache-dir /shared/fc
+      ...
+      bddoia features --checkpoint runs/p1/best.pt out/splits --shard 3/4 --cache-dir /shared/fc
+    """
+    from pipelines.features import extract
+
+    names = [s.strip() for s in splits.split(",") if s.strip()]
+    bad = [s for s in names if s not in SPLITS]
+    if bad or not names:
+        raise click.BadParameter(f"{splits!r}: choose from {','.join(SPLITS)}",
+                                 param_hint="--splits")
+    res = extract(checkpoint, splits_dir, names, shard=shard, cache_dir=cache_dir, device=device)
+    i, n = shard
+    for s, r in res["splits"].items():
+        click.echo(f"{s:5s} shard {i}/{n}: {r['images']} images, {r['computed']} computed, "
+                   f"{r['reused']} already cached")
+    click.echo(f"cache: {res['cache']} ({res['seconds']:.1f} s)")
