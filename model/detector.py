@@ -2,8 +2,9 @@
 
 Nothing here downloads: the detector is built with ``weights=None, weights_backbone=None`` and
 its state_dict is read from a file the user gives (``--detector-weights PATH``), e.g. one saved
-with ``torch.save(fasterrcnn_resnet50_fpn(weights="DEFAULT").state_dict(), PATH)`` on a machine
-with internet access.
+on a machine with internet access with ``torch.save(model.state_dict(), PATH)``, where ``model``
+is torchvision's ``fasterrcnn_resnet50_fpn`` built with its COCO weights
+(``FasterRCNN_ResNet50_FPN_Weights.COCO_V1``).
 """
 
 from __future__ import annotations
