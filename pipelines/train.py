@@ -83,7 +83,10 @@ class TrainConfig:
     weight_decay: float | None = None  # phase 1: 1e-4, phase 2: 1e-6
     lr_step: int | None = None  # epochs between x lr_gamma; phase 1: 10, phase 2: 5
     lr_gamma: float = 0.1
-    early_stop: str = "val_loss"  # val_loss (min) or val_auc (max)
+    # val_loss (min), val_auc (max), or auto: val_auc for the EDL head, whose loss includes the
+    # KL term annealed by min(1, epoch/10), so its value grows over the first epochs and an
+    # early stop on it picks epoch 0; val_loss for BCE.
+    early_stop: str = "auto"
     patience: int = 10  # epochs without improvement before stopping
     # data
     augment: bool = False  # conventional AG (brightness, contrast, colour, noise)
@@ -150,6 +153,8 @@ class TrainConfig:
             raise ConfigError("--init checkpoint has another architecture: " + "; ".join(diffs)
                               + ". Leave these options out to use the checkpoint's")
         cfg = replace(self, **upd)
+        if cfg.early_stop == "auto":
+            cfg = replace(cfg, early_stop="val_auc" if cfg.head == "edl" else "val_loss")
         cfg._validate()
         return cfg
 

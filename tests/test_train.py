@@ -407,3 +407,11 @@ def test_reweight_vector_and_augmentation_entries(toy):
     bad = ag.assign(file_name="nope.png")
     with pytest.raises(ManifestError, match=r"nope\.png is not in the train split"):
         augmentation_entries(d, bad, "ag")
+
+
+def test_early_stop_auto_follows_the_head():
+    from pipelines.train import TrainConfig
+
+    assert TrainConfig("s", "o").resolved().early_stop == "val_auc"
+    assert TrainConfig("s", "o", head="bce").resolved().early_stop == "val_loss"
+    assert TrainConfig("s", "o", early_stop="val_loss").resolved().early_stop == "val_loss"

@@ -41,7 +41,9 @@ def _size(ctx, param, value):
 @click.option("--weight-decay", type=float, default=None, help="Default 1e-4 / 1e-6.")
 @click.option("--lr-step", type=click.IntRange(min=1), default=None,
               help="Epochs between lr x0.1 (default 10 / 5).")
-@click.option("--early-stop", type=click.Choice(["val_loss", "val_auc"]), default=None)
+@click.option("--early-stop", type=click.Choice(["auto", "val_loss", "val_auc"]), default=None,
+              help="Metric for early stopping and best.pt; auto (default): val_auc for the EDL "
+              "head (its annealed KL term makes val_loss grow early), val_loss for BCE.")
 @click.option("--patience", type=click.IntRange(min=1), default=None, help="Default 10 epochs.")
 @click.option("--augment/--no-augment", "augment", default=None,
               help="Conventional AG: brightness, contrast, colour, noise (p=0.5 each).")
