@@ -113,6 +113,35 @@ def label_map_option(f):
     )(f)
 
 
+def cache_dir_option(f):
+    return click.option(
+        "--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+        help="Feature cache folder. [default: SPLITS_DIR/../feature_cache]",
+    )(f)
+
+
+def device_option(f):
+    return click.option("--device", default="cpu", show_default=True,
+                        help="torch device, e.g. cuda or cuda:0.")(f)
+
+
+def _parse_shard(ctx: click.Context, param: click.Parameter, value: str | None):
+    from bddoia_tools.errors import ConfigError
+    from bddoia_tools.sharding import parse_shard
+
+    if value is None:
+        return (0, 1)
+    try:
+        return parse_shard(value)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
+
+
+def shard_option(help: str):
+    return click.option("--shard", callback=_parse_shard, default="0/1", show_default=True,
+                        metavar="I/N", help=help)
+
+
 def data_root_argument(f):
     return click.argument("root", type=click.Path(path_type=Path))(f)
 

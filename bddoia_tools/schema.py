@@ -86,5 +86,15 @@ MANIFEST_COLUMNS: tuple[str, ...] = (
     "details",
 )
 
+#: Tables written by `bddoia audit` (AUDIT/<table>/part-<i>-of-<n>.parquet, DESIGN.md §4).
+AUDIT_TABLES: tuple[str, ...] = (
+    "label_scores",
+    "image_scores",
+    "reweighting",
+    "augmentation_candidates",
+    "ambiguity",
+    "thresholds",
+)
+
 #: Released image size (width, height).
 IMAGE_SIZE: tuple[int, int] = (1280, 720)

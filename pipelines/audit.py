@@ -28,7 +28,6 @@ sharded) plus ``OUT/audit.duckdb`` (:mod:`reports.db`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -44,20 +43,14 @@ import pyarrow as pa
 
 from bddoia_tools.errors import CheckpointError, ConfigError, ManifestError, OutputExistsError
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS, LabelMap
-from bddoia_tools.schema import SPLITS, Issue
+from bddoia_tools.schema import AUDIT_TABLES, SPLITS, Issue
+from bddoia_tools.sharding import parse_shard, shard_mask, shard_of  # noqa: F401 (re-exported)
 from bddoia_tools.tables import hash_files, provenance, read_table, write_json_atomic, write_parquet
 from pipelines.uncertainty import EvidentialScores, evidential_scores
 
 # ----------------------------------------------------------------------------- names and schemas
 
-TABLES: tuple[str, ...] = (
-    "label_scores",
-    "image_scores",
-    "reweighting",
-    "augmentation_candidates",
-    "ambiguity",
-    "thresholds",
-)
+TABLES: tuple[str, ...] = AUDIT_TABLES
 
 SCOPES: dict[str, tuple[int, ...]] = {
     "actions": tuple(range(N_ACTIONS)),
@@ -1064,30 +1057,6 @@ def recompute_tables(
 
 
 # ----------------------------------------------------------------------------- sharding
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"i/n"`` → ``(i, n)`` with 0 <= i < n; raises :class:`ConfigError`."""
-    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text or "")
-    if not m:
-        raise ConfigError(f"--shard {text!r}: expected i/n, e.g. 0/4")
-    i, n = int(m.group(1)), int(m.group(2))
-    if n < 1 or not 0 <= i < n:
-        raise ConfigError(f"--shard {text}: need 0 <= i < n")
-    return i, n
-
-
-def shard_of(split: str, file_name: str, n: int) -> int:
-    """The shard of an image: a stable hash of ``split/file_name`` (independent of row order)."""
-    if n == 1:
-        return 0
-    h = hashlib.sha1(f"{split}/{file_name}".encode()).digest()
-    return int.from_bytes(h[:8], "big") % n
-
-
-def shard_mask(split: str, file_names: Sequence[str], shard: tuple[int, int]) -> np.ndarray:
-    i, n = shard
-    return np.array([shard_of(split, str(f), n) == i for f in file_names], dtype=bool)
 
 
 def part_name(shard: tuple[int, int]) -> str:

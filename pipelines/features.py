@@ -450,8 +450,9 @@ def extract(checkpoint: str | Path, splits_dir: str | Path, splits: Sequence[str
     import tempfile
 
     from bddoia_tools.errors import ConfigError
+    from bddoia_tools.sharding import shard_mask
     from bddoia_tools.tables import read_table
-    from pipelines.audit import shard_mask, write_subset_split
+    from pipelines.audit import write_subset_split
     from pipelines.predict import default_cache_dir, load_model, split_source
 
     t0 = time.perf_counter()

@@ -37,21 +37,11 @@ from typing import Any
 
 from bddoia_tools.errors import ConfigError, ManifestError
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
-from bddoia_tools.schema import SPLITS
+from bddoia_tools.schema import AUDIT_TABLES, SPLITS
 
 DB_NAME = "audit.duckdb"
 SQL_DIR = Path(__file__).with_name("sql")
 
-#: The audit tables (same names as ``pipelines.audit.TABLES``; kept here so that building and
-#: querying the database never imports the audit pipeline).
-AUDIT_TABLES: tuple[str, ...] = (
-    "label_scores",
-    "image_scores",
-    "reweighting",
-    "augmentation_candidates",
-    "ambiguity",
-    "thresholds",
-)
 _AMBIGUITY_KINDS = ("confident_disagreement", "high_data_uncertainty",
                     "duplicate_label_conflict", "rule_violation")
 _PART = re.compile(r"part-(\d+)-of-(\d+)\.parquet")

@@ -44,15 +44,13 @@ from bddoia_tools.labels import (
     N_LABELS,
     LabelMap,
 )
-from bddoia_tools.schema import DROPPING_ISSUES, ISSUE_CODES, SPLITS
+from bddoia_tools.schema import AUDIT_TABLES, DROPPING_ISSUES, ISSUE_CODES, SPLITS
 from bddoia_tools.tables import read_parquet_meta, read_table
 from pipelines.metrics import PAPER_COLUMNS, auroc, classification_table
 from reports import figures
 
 INDEX = "index.html"
 FIGURES_DIR = "figures"
-AUDIT_TABLES: tuple[str, ...] = ("label_scores", "image_scores", "reweighting",
-                                 "augmentation_candidates", "ambiguity", "thresholds")
 LABEL_SCORE_COLUMNS: tuple[str, ...] = ("split", "file_name", "label", "label_group", "y",
                                         "alpha", "beta", "S", "p", "u", "entropy",
                                         "expected_entropy", "mutual_info", "y_hat", "correct")

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import force_option, out_option
-from bddoia_tools.errors import ConfigError
+from bddoia_tools.cli import cache_dir_option, device_option, force_option, out_option, shard_option
 from bddoia_tools.schema import SPLITS
 
 
@@ -23,17 +22,6 @@ def _splits(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str
         raise click.BadParameter(f"{value!r}: give a comma-separated subset of "
                                  f"{','.join(SPLITS)}", ctx=ctx, param=param)
     return names
-
-
-def _shard(ctx: click.Context, param: click.Parameter, value: str | None):
-    if value is None:
-        return (0, 1)
-    from pipelines.audit import parse_shard
-
-    try:
-        return parse_shard(value)
-    except ConfigError as exc:
-        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
 
 
 @click.command("audit")
@@ -55,16 +43,14 @@ def _shard(ctx: click.Context, param: click.Parameter, value: str | None):
 @click.option("--no-augment", is_flag=True, help="Skip the augmentation search.")
 @click.option("--augment-max", type=click.IntRange(min=0), default=None,
               help="Search at most this many (most uncertain) train images.")
-@click.option("--shard", callback=_shard, default=None, metavar="I/N",
-              help="Write partition I of N (0-based); the database reads all partitions.")
+@shard_option("Write partition I of N (0-based); the database reads all partitions.")
 @click.option("--manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Clean manifest. [default: SPLITS_DIR/../manifest.parquet]")
 @click.option("--clean-report", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="clean_report.json with learned rules. [default: beside the manifest]")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Feature cache. [default: SPLITS_DIR/../feature_cache]")
+@cache_dir_option
 @click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda.")
+@device_option
 @click.option("--rebuild-db", is_flag=True,
               help="Only rebuild AUDIT/audit.duckdb from the Parquet parts (e.g. after moving "
                    "the folder or when all shards are done).")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import echo_err, force_option
+from bddoia_tools.cli import cache_dir_option, device_option, echo_err, force_option
 
 
 @click.command()
@@ -21,10 +21,9 @@ from bddoia_tools.cli import echo_err, force_option
               help="PATHS are run folders: print their results side by side like the paper.")
 @click.option("--splits-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="With --compare: evaluate each run's best.pt on this splits folder.")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Feature cache (default SPLITS_DIR/../feature_cache).")
+@cache_dir_option
 @click.option("--batch-size", type=click.IntRange(min=1), default=64, show_default=True)
-@click.option("--device", default="cpu", show_default=True)
+@device_option
 @click.option("--torch-threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="torch intra-op threads (0 = torch's default; 1 is fastest on a busy CPU).")
 @force_option

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import force_option, label_map_option, out_option
+from bddoia_tools.cli import device_option, force_option, label_map_option, out_option
 
 
 @click.command()
@@ -22,7 +22,7 @@ from bddoia_tools.cli import force_option, label_map_option, out_option
 @click.option("--boxes", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Boxes Parquet (split, file_name, x1, y1, x2, y2, score); default: the "
                    "run's own, else boxes.parquet beside the images.")
-@click.option("--device", default="cpu", show_default=True, help="torch device.")
+@device_option
 @label_map_option
 @force_option
 def explain(checkpoint: Path, images: tuple[Path, ...], out: Path, splits_dir: Path | None,

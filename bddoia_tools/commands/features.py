@@ -6,17 +6,8 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.errors import ConfigError
+from bddoia_tools.cli import cache_dir_option, device_option, shard_option
 from bddoia_tools.schema import SPLITS
-
-
-def _shard(ctx: click.Context, param: click.Parameter, value: str):
-    from pipelines.audit import parse_shard
-
-    try:
-        return parse_shard(value)
-    except ConfigError as exc:
-        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
 
 
 @click.command("features")
@@ -25,11 +16,9 @@ def _shard(ctx: click.Context, param: click.Parameter, value: str):
 @click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--splits", default=",".join(SPLITS), show_default=True,
               help="Comma-separated splits to extract.")
-@click.option("--shard", default="0/1", show_default=True, callback=_shard, metavar="I/N",
-              help="Extract only shard I of N (run I = 0..N-1 anywhere, into one cache).")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Feature cache folder (default: SPLITS_DIR/../feature_cache).")
-@click.option("--device", default="cpu", show_default=True, help="torch device, e.g. cuda:0.")
+@shard_option("Extract only shard I of N (run I = 0..N-1 anywhere, into one cache).")
+@cache_dir_option
+@device_option
 def features(checkpoint: Path, splits_dir: Path, splits: str, shard: tuple[int, int],
              cache_dir: Path | None, device: str) -> None:
     """Compute and cache the frozen detector/backbone features of a shard of the images.
