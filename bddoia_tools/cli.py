@@ -18,7 +18,7 @@ import click
 from bddoia_tools import __version__
 from bddoia_tools.errors import BddoiaError, ConfigError, describe_os_error, printable_path
 from bddoia_tools.parsing import parse_splits, parse_wxh
-from bddoia_tools.progress import configure_logging
+from bddoia_tools.progress import configure_logging, status
 from bddoia_tools.sharding import resolve_shard, shard_from_env
 
 #: command name -> "module:attribute". Keep in the order of the pipeline.
@@ -193,7 +193,8 @@ def data_root_argument(f):
 
 
 def echo_err(msg: str) -> None:
-    click.echo(msg, err=True)
+    """A status line: stderr unless ``--quiet``, and the log file (:func:`progress.status`)."""
+    status(msg)
 
 
 if __name__ == "__main__":  # pragma: no cover

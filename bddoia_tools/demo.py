@@ -72,6 +72,11 @@ class DemoConfig:
     hidden: int = 64
     width: int = 32  # tiny backbone width
     workers: int = 0  # synth/clean processes (0 = all cores)
+    # One torch thread whatever the machine: the digits then depend on the seed and the library
+    # versions only, not on the CPUs or the load (the float summation order changes with the
+    # thread count), and a 1-thread epoch of this small model is as fast as a 2-thread one on
+    # a quiet 2-core machine and several times faster beside other work (docs/MODEL.md).
+    torch_threads: int = 1
     explain: int = 3  # explanation figures of the most ambiguous test images
     force: bool = False
 
@@ -216,8 +221,8 @@ def run_demo(cfg: DemoConfig, log: Callable[[str], None] = print,
     # Early stopping on validation AUC: the validation loss includes the KL term, whose weight
     # grows with the epoch (min(1, epoch / 10)), so it tends to pick the first epoch.
     common = {"splits_dir": str(p["splits"]), "seed": cfg.seed, "batch_size": cfg.batch_size,
-              "threads": 0, "boxes": str(p["synth"] / BOXES_FILE), "early_stop": "val_auc",
-              "force": cfg.force}
+              "threads": 0, "torch_threads": cfg.torch_threads,
+              "boxes": str(p["synth"] / BOXES_FILE), "early_stop": "val_auc", "force": cfg.force}
     t0 = stage("train phase 1")
     r1 = T.train(T.TrainConfig(out=str(p["phase1"]), phase=1, epochs=cfg.epochs_phase1,
                                image_size=cfg.image_size, hidden=cfg.hidden, width=cfg.width,

@@ -8,6 +8,11 @@
   as plain lines (level WARNING, INFO or DEBUG) and, with a log file, to that file with a time
   stamp (INFO, or DEBUG with ``--verbose``; ``--quiet`` silences only stderr).
 
+* :func:`status` and :func:`result` are how commands talk to people: a status line (``[1/9] synth
+  ...``, ``wrote ...``) is an INFO message on stderr, hidden by ``--quiet``; a result (a table, a
+  path a script reads) goes to stdout whatever the verbosity. Both are also written to the log
+  file, so the file alone tells what a run did and printed.
+
 Library code logs to ``logging.getLogger("bddoia.<module>")`` and never configures handlers.
 """
 
@@ -20,6 +25,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
+import click
+
 T = TypeVar("T")
 
 LOGGER = "bddoia"
@@ -29,6 +36,29 @@ _HANDLER_TAG = "_bddoia_handler"
 _state = {"quiet": False}  # set by configure_logging: --quiet also hides bars
 
 log = logging.getLogger(f"{LOGGER}.progress")
+#: results printed to stdout are recorded under this logger: file handlers only, never stderr
+RESULT_LOGGER = f"{LOGGER}.result"
+#: lines a library printed to stderr itself (shown even when logging is not set up, as in a
+#: notebook that calls ``pipelines.train.train``) are recorded here: file handlers only
+PRINTED_LOGGER = f"{LOGGER}.printed"
+_FILE_ONLY = frozenset({RESULT_LOGGER, PRINTED_LOGGER})
+
+
+def status(msg: str) -> None:
+    """A line for the person running the command: stderr (not with ``--quiet``) and the log file."""
+    logging.getLogger(f"{LOGGER}.status").info(msg)
+
+
+def result(msg: str) -> None:
+    """What the command produced, on stdout (whatever the verbosity), also in the log file."""
+    click.echo(msg)
+    logging.getLogger(RESULT_LOGGER).info(msg)
+
+
+def printed(msg: str) -> None:
+    """Print ``msg`` to stderr (whatever logging says) and record it in the log file."""
+    print(msg, file=sys.stderr, flush=True)
+    logging.getLogger(PRINTED_LOGGER).info(msg)
 
 
 def in_notebook() -> bool:
@@ -116,6 +146,7 @@ class _StderrHandler(logging.StreamHandler):
 
     def __init__(self) -> None:
         super().__init__()
+        self.addFilter(lambda record: record.name not in _FILE_ONLY)  # printed already
 
     @property
     def stream(self):  # type: ignore[override]

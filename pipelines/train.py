@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,8 +32,14 @@ from bddoia_tools.errors import CheckpointError, ConfigError, OutputExistsError
 from bddoia_tools.labels import N_LABELS, load_label_map
 from bddoia_tools.locking import LOCK_NAME, output_lock
 from bddoia_tools.outputs import begin_outputs, commit_outputs, marker_path
-from bddoia_tools.parallel import ThreadPlan, available_cpus, plan_threads, set_opencv_threads
-from bddoia_tools.progress import format_duration, progress
+from bddoia_tools.parallel import (
+    ThreadPlan,
+    available_cpus,
+    others_load,
+    plan_threads,
+    set_opencv_threads,
+)
+from bddoia_tools.progress import format_duration, printed, progress
 from bddoia_tools.tables import (
     hash_files,
     provenance,
@@ -145,7 +150,7 @@ def _broadcast_flag(d: Dist, flag: bool) -> bool:
 def _note(msg: str) -> None:
     """A line for the person waiting (stderr, rank 0 only)."""
     if int(os.environ.get("RANK", "0")) == 0:
-        print(msg, file=sys.stderr, flush=True)
+        printed(msg)
 
 
 def configure_threads(cfg: TrainConfig) -> ThreadPlan:
@@ -164,6 +169,27 @@ def configure_threads(cfg: TrainConfig) -> ThreadPlan:
         torch.set_num_interop_threads(plan.interop_threads)
     set_opencv_threads(plan.opencv_threads)
     return plan
+
+
+def replan_threads(cfg: TrainConfig, plan: ThreadPlan, world: int = 1) -> ThreadPlan | None:
+    """Before an epoch: torch's intra-op threads for the load *now*, when the user left them to
+    us (``--torch-threads 0``) on a CPU run of one process; the new plan, or None if unchanged.
+
+    The plan made at start goes stale when other work starts or stops beside a long run, and
+    intra-op threads that wait on a core another process holds spin at every barrier: a
+    2-thread epoch of the demo's model beside a test suite took 77 s, a 1-thread epoch 4-6 s
+    (the demo's splits, tiny 160x96, batch 16). Re-planning costs a 0.1 s load sample.
+    """
+    import torch
+
+    if cfg.torch_threads or not str(cfg.device).startswith("cpu") or world > 1:
+        return None
+    new = plan_threads(torch_threads=0, decode_workers=plan.decode_workers, cpus=plan.cpus,
+                       others=others_load(0.1))
+    if new.torch_threads == torch.get_num_threads():
+        return None
+    torch.set_num_threads(new.torch_threads)
+    return new
 
 
 def _fmt_s(s: float) -> str:
@@ -512,6 +538,9 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
     epoch = start_epoch - 1
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
+        if epoch > start_epoch and (changed := replan_threads(cfg, plan, dist.world)):
+            _note(f"threads: {changed.describe()} (the load changed; was {plan.torch_threads})")
+            plan = changed
         net.train()
         src_t.set_epoch(epoch)
         # phase 2 continues the KL annealing where its --init run stopped (so the weight does
@@ -560,6 +589,7 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
             "val_action_mF1": tab["action_mF1"], "val_reason_mF1": tab["reason_mF1"],
             "val_auroc_u_errors": tab["auroc_u_errors"],
             "train_seconds": train_s, "train_images_per_s": cnt / max(train_s, 1e-9),
+            "torch_threads": plan.torch_threads,  # results depend on it (float summation order)
         }
         img_s.append(row["train_images_per_s"])
         score = row[cfg.early_stop]

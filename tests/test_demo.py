@@ -84,3 +84,26 @@ def test_demo_end_to_end_small(tmp_path):
     # a second run refuses to clobber without --force
     r2 = CliRunner().invoke(cli, ["demo", "--out", str(out), "--n", "200"])
     assert r2.exit_code == 1 and "pass --force" in r2.output
+
+
+def test_demo_digits_do_not_depend_on_the_cpus_or_the_load(tmp_path, monkeypatch):
+    """Issue 14.9: the demo trains with one torch thread whatever the machine, so the CPUs it
+    finds and the load beside it (which size the decode workers and process pools) do not move
+    its numbers: two runs on "different machines" agree to the last bit."""
+    import pandas as pd
+
+    import pipelines.train as T
+
+    runs = {}
+    for name, cpus, others, workers in (("one_cpu", 1, 0.0, 1), ("busy_4cpu", 4, 2.6, 2)):
+        monkeypatch.setattr(T, "available_cpus", lambda c=cpus: c)
+        monkeypatch.setattr(T, "others_load", lambda sample_s=0.25, o=others: o)
+        out = tmp_path / name
+        res = run_demo(DemoConfig(out=out, n=150, epochs_phase1=2, epochs_phase2=1, explain=0,
+                                  workers=workers), log=lambda s: None)
+        m = pd.concat([pd.read_parquet(out / "runs" / r / "metrics.parquet") for r in
+                       ("phase1", "phase2")], ignore_index=True)
+        assert set(m["torch_threads"]) == {1}
+        runs[name] = (res.metrics, m[["train_loss", "val_loss", "val_auc"]])
+    assert runs["one_cpu"][0] == runs["busy_4cpu"][0]
+    pd.testing.assert_frame_equal(runs["one_cpu"][1], runs["busy_4cpu"][1], check_exact=True)

@@ -125,3 +125,31 @@ def test_estimate_line_names_the_flags_that_make_it_finish():
     assert estimate_line(small, 0.01, 100, 3) == (
         "estimate: 1 s per epoch of training steps x 10 epochs = 10 s (measured on 3 batches; "
         "validation extra)")
+
+
+def test_replan_threads_follows_the_load_between_epochs(monkeypatch):
+    import torch
+
+    from pipelines import train as T
+
+    before = torch.get_num_threads()
+    plan = P.plan_threads(cpus=2, others=0.0)
+    assert plan.torch_threads == 2
+    auto = T.TrainConfig(out="x", splits_dir="y")  # torch_threads 0: ours to choose
+    try:
+        torch.set_num_threads(2)
+        monkeypatch.setattr(T, "others_load", lambda sample_s=0.25: 1.7)  # a busy process came
+        busy = T.replan_threads(auto, plan)
+        assert busy is not None and busy.torch_threads == 1 and torch.get_num_threads() == 1
+        assert T.replan_threads(auto, busy) is None  # still busy: nothing to change
+        monkeypatch.setattr(T, "others_load", lambda sample_s=0.25: 0.1)  # and went away
+        quiet = T.replan_threads(auto, busy)
+        assert quiet is not None and quiet.torch_threads == 2 and torch.get_num_threads() == 2
+        # what the user asked for, a cuda run and a multi-process run are left alone
+        monkeypatch.setattr(T, "others_load", lambda sample_s=0.25: 1.7)
+        assert T.replan_threads(T.TrainConfig(out="x", splits_dir="y", torch_threads=2), plan) is None
+        assert T.replan_threads(T.TrainConfig(out="x", splits_dir="y", device="cuda"), plan) is None
+        assert T.replan_threads(auto, plan, world=2) is None
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

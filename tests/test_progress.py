@@ -86,6 +86,13 @@ def test_train_prints_one_line_per_epoch_without_a_tty(toy, tmp_path):
     assert last.endswith("ETA 0s")
     text = log_file.read_text()
     assert len(re.findall(r"INFO bddoia\.train: epoch \d/3 \(phase 1\)", text)) == 3
+    # the command's own lines are in the file too: its status line (stderr) and its result
+    # (stdout, the best checkpoint's path), so the file alone tells what the run printed
+    assert re.search(r"INFO bddoia\.status: trained 3 epochs on 16 images", text)
+    best = str(tmp_path / "run" / "best.pt")
+    assert res.stdout.strip() == best
+    assert f"INFO bddoia.result: {best}" in text
+    assert "trained 3 epochs" not in res.stdout and "trained 3 epochs" in res.stderr
 
 
 def test_quiet_silences_epoch_lines_but_not_the_log_file(toy, tmp_path):
@@ -95,4 +102,7 @@ def test_quiet_silences_epoch_lines_but_not_the_log_file(toy, tmp_path):
     assert res.exit_code == 0, res.output
     assert not EPOCH_LINE.findall(res.stderr)
     assert "epoch 1/3" not in res.stderr
+    assert "trained 3 epochs" not in res.stderr  # status lines are hidden, results are not
+    assert res.stdout.strip() == str(tmp_path / "run" / "best.pt")
+    assert "bddoia.status: trained 3 epochs" in log_file.read_text()
     assert len(re.findall(r"bddoia\.train: epoch \d/3", log_file.read_text())) == 3

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import echo_err, force_option, out_option
+from bddoia_tools.progress import result
 
 
 def _list(ctx, param, value):
@@ -79,6 +80,6 @@ def ablate(splits_dir: Path, out: Path, seeds: int, variants: tuple[str, ...], b
                        batch_size=batch_size, freeze_backbone=freeze_backbone,
                        augment_max=augment_max, n_bootstrap=n_bootstrap, force=force)
     res = run_ablation(cfg, log=echo_err)
-    click.echo(res.text)
-    click.echo(f"\nwrote {res.out}/ablation.parquet ({len(res.table)} rows) and "
+    result(res.text)
+    result(f"\nwrote {res.out}/ablation.parquet ({len(res.table)} rows) and "
                f"ablation_images.parquet in {res.seconds:.0f} s")

@@ -12,6 +12,7 @@ import click
 from bddoia_tools.apply import LINK_MODES, apply_corrections
 from bddoia_tools.cli import data_root_argument, force_option, label_map_option, out_option
 from bddoia_tools.labels import load_label_map
+from bddoia_tools.progress import result
 
 
 @click.command("apply")
@@ -43,7 +44,7 @@ def apply(root: Path, corrections: Path, out: Path, link: str, label_map: Path |
                             label_map=load_label_map(label_map), force=force)
     split_txt = ", ".join(f"{s} {n:,}" for s, n in res.written.items())
     link_txt = ", ".join(f"{n:,} {k}" for k, n in sorted(res.linked.items()))
-    click.echo(f"Wrote {out}: {split_txt} records; images: {link_txt or 'none'}")
-    click.echo(f"Changes: {res.count('set')} labels set, {res.count('drop')} records dropped, "
+    result(f"Wrote {out}: {split_txt} records; images: {link_txt or 'none'}")
+    result(f"Changes: {res.count('set')} labels set, {res.count('drop')} records dropped, "
                f"{res.count('not_written')} records not writable (see {out}/changes.csv); "
                f"{res.seconds:.1f}s")

@@ -16,12 +16,13 @@ from bddoia_tools.audit_parts import audit_completeness
 from bddoia_tools.cli import (
     cache_dir_option,
     device_option,
+    echo_err,
     force_option,
     out_option,
     shard_option,
     splits_callback,
 )
-from bddoia_tools.progress import progress
+from bddoia_tools.progress import progress, result
 from bddoia_tools.schema import SPLITS
 
 
@@ -101,7 +102,7 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
 
         t0 = time.perf_counter()
         db = build_database(out)
-        click.echo(f"Rebuilt {db} in {time.perf_counter() - t0:.1f}s")
+        result(f"Rebuilt {db} in {time.perf_counter() - t0:.1f}s")
         _say_if_partial(out)
         return
     if checkpoint is None and predictions is None:
@@ -120,22 +121,22 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
                          manifest=manifest,
                          clean_report=clean_report, cache_dir=cache_dir, batch_size=batch_size,
                          device=device, force=force, predictions=predictions)
-    res = run_audit(config, progress=progress, say=lambda line: click.echo(line, err=True),
+    res = run_audit(config, progress=progress, say=echo_err,
                     train_run=_train_run)
     database = build_database(out)
     r = res.rows
     for note in res.notices:
-        click.echo(f"note: {note}", err=True)
-    click.echo(
+        echo_err(f"note: {note}")
+    result(
         f"Audited {r['image_scores']} images ({r['label_scores']} label rows) of "
         f"{','.join(splits)} in {res.seconds:.1f}s; u_threshold={_num(res.thresholds['u_threshold'])} "
         f"h_threshold={_num(res.thresholds['h_threshold'])}"
     )
-    click.echo(f"  reweighting: {r['reweighting']} train rows; augmentation candidates: "
+    result(f"  reweighting: {r['reweighting']} train rows; augmentation candidates: "
                f"{r['augmentation_candidates']}; ambiguity: {r['ambiguity']} rows"
                + (f"; train scored out of fold ({folds} folds), training_dynamics: "
                   f"{r['training_dynamics']} rows" if folds else ""))
-    click.echo(f"  wrote {out}/<table>/part-{shard[0]}-of-{shard[1]}.parquet"
+    result(f"  wrote {out}/<table>/part-{shard[0]}-of-{shard[1]}.parquet"
                + f" and {database}")
     _say_if_partial(out)
 
@@ -149,4 +150,4 @@ def _say_if_partial(out: Path) -> None:
 
     state = audit_completeness(out)
     if not state.complete:
-        click.echo(f"note: {state.notice()}", err=True)
+        echo_err(f"note: {state.notice()}")

@@ -11,6 +11,7 @@ from bddoia_tools.clean import CleanConfig, CleanResult, parse_size
 from bddoia_tools.clean import clean as run_clean
 from bddoia_tools.cli import (
     data_root_argument,
+    echo_err,
     force_option,
     label_map_option,
     out_option,
@@ -19,6 +20,7 @@ from bddoia_tools.cli import (
 from bddoia_tools.errors import ConfigError
 from bddoia_tools.imaging import DEFAULT_MAX_BYTES, DEFAULT_MAX_PIXELS
 from bddoia_tools.near_dup import NearDupConfig
+from bddoia_tools.progress import result
 from bddoia_tools.rules import RuleConfig
 from bddoia_tools.schema import ISSUE_CODES
 
@@ -94,10 +96,10 @@ def clean(root: Path, out: Path, images_dir: Path | None, annotations_dir: Path 
         label_map=label_map,
         workers=workers,
     )
-    result = run_clean(cfg, out, force=force, log=click.echo)
-    click.echo(format_summary(result))
+    res = run_clean(cfg, out, force=force, log=echo_err)
+    result(format_summary(res))
     if timings:
-        click.echo(format_timings(result.timings, result.seconds))
+        result(format_timings(res.timings, res.seconds))
 
 
 def format_timings(timings: dict[str, float], total: float) -> str:

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import echo_err, force_option, seed_option, workers_option
+from bddoia_tools.progress import result
 
 
 @click.command()
@@ -40,4 +41,4 @@ def demo(out: Path, n: int, epochs: int, epochs_phase2: int, n_explain: int, see
     cfg = DemoConfig(out=out, n=n, seed=seed, epochs_phase1=epochs, epochs_phase2=epochs_phase2,
                      workers=workers, explain=n_explain, force=force)
     res = run_demo(cfg, log=echo_err)
-    click.echo(format_summary(res))
+    result(format_summary(res))

@@ -8,6 +8,7 @@ import click
 
 from bddoia_tools.cli import cache_dir_option, device_option, echo_err, force_option
 from bddoia_tools.errors import ConfigError
+from bddoia_tools.progress import result
 
 
 @click.command()
@@ -60,7 +61,7 @@ def evaluate(paths, checkpoint, split, out, compare, splits_dir, population, man
                 raise ConfigError(f"{p}: run folder not found")
         rows = E.compare(list(paths), split, splits_dir=splits_dir, cache_dir=cache_dir,
                          device=device)
-        click.echo(E.format_rows(rows))
+        result(E.format_rows(rows))
         return
     if checkpoint is None or len(paths) != 1:
         raise ConfigError("give --checkpoint CKPT and one SPLITS_DIR, or --compare RUN_A RUN_B ...")
@@ -79,4 +80,4 @@ def evaluate(paths, checkpoint, split, out, compare, splits_dir, population, man
             echo_err(f"note: {note}")
         echo_err(f"evaluated {n} {split} images ({ev.population}); wrote {written['parquet']}, "
                  f"{written['json']}, {written['predictions']}")
-    click.echo(E.format_rows(rows))
+    result(E.format_rows(rows))

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import device_option, force_option, label_map_option, out_option
+from bddoia_tools.cli import device_option, echo_err, force_option, label_map_option, out_option
 from bddoia_tools.labels import load_label_map
+from bddoia_tools.progress import result
 
 
 @click.command()
@@ -46,6 +47,6 @@ def explain(checkpoint: Path, images: tuple[Path, ...], out: Path, splits_dir: P
     res = run_explain(checkpoint, list(images), out, splits_dir=splits_dir, boxes=boxes,
                       force=force, device=device, label_map=lm)
     for n in res.notices:
-        click.echo(f"note: {n}", err=True)
-    click.echo(f"wrote {len(res.files)} figure(s) to {out} ({res.with_truth} with ground truth) "
+        echo_err(f"note: {n}")
+    result(f"wrote {len(res.files)} figure(s) to {out} ({res.with_truth} with ground truth) "
                f"in {time.perf_counter() - t0:.1f} s")

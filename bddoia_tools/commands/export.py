@@ -12,6 +12,7 @@ import click
 from bddoia_tools.cli import force_option, label_map_option, out_option
 from bddoia_tools.export import FORMATS, export_review
 from bddoia_tools.labels import load_label_map
+from bddoia_tools.progress import result
 
 
 @click.command("export")
@@ -49,6 +50,6 @@ def export(audit: Path, to: str, top: int, out: Path, splits_dir: Path | None,
     res = export_review(audit, to, out, top=top, splits_dir=splits_dir,
                         document_root=ls_document_root, label_map=load_label_map(label_map),
                         force=force)
-    click.echo(f"Exported {res.items} images ({to}) in {res.seconds:.1f}s:")
+    result(f"Exported {res.items} images ({to}) in {res.seconds:.1f}s:")
     for f in res.files:
-        click.echo(f"  {f}")
+        result(f"  {f}")

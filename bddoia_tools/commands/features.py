@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import cache_dir_option, device_option, shard_option, splits_callback
+from bddoia_tools.progress import result
 from bddoia_tools.schema import SPLITS
 
 
@@ -37,6 +38,6 @@ def features(checkpoint: Path, splits_dir: Path, splits: tuple[str, ...], shard:
     res = extract(checkpoint, splits_dir, list(splits), shard=shard, cache_dir=cache_dir, device=device)
     i, n = shard
     for s, r in res["splits"].items():
-        click.echo(f"{s:5s} shard {i}/{n}: {r['images']} images, {r['computed']} computed, "
+        result(f"{s:5s} shard {i}/{n}: {r['images']} images, {r['computed']} computed, "
                    f"{r['reused']} already cached")
-    click.echo(f"cache: {res['cache']} ({res['seconds']:.1f} s)")
+    result(f"cache: {res['cache']} ({res['seconds']:.1f} s)")

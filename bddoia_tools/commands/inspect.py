@@ -10,6 +10,7 @@ import click
 
 from bddoia_tools.cli import data_root_argument
 from bddoia_tools.oia_format import read_dataset
+from bddoia_tools.progress import result
 from bddoia_tools.schema import ISSUE_CODES
 
 
@@ -53,16 +54,16 @@ def inspect(root: Path, images_dir: Path | None, annotations_dir: Path | None, a
                          "annotations": str(ds.layout.annotations_dir)}
     summary["notices"] = ds.notices
     if as_json:
-        click.echo(json.dumps(summary, indent=2, sort_keys=True))
+        result(json.dumps(summary, indent=2, sort_keys=True))
         return
-    click.echo(f"annotations: {ds.layout.annotations_dir}\nimages:      {ds.layout.images_dir}")
+    result(f"annotations: {ds.layout.annotations_dir}\nimages:      {ds.layout.images_dir}")
     for n in ds.notices:
-        click.echo(f"note: {n}")
-    click.echo("records: " + ", ".join(f"{s} {n}" for s, n in summary["records"].items()))
+        result(f"note: {n}")
+    result("records: " + ", ".join(f"{s} {n}" for s, n in summary["records"].items()))
     if not summary["issues"]:
-        click.echo("no annotation issues found")
+        result("no annotation issues found")
     for code, by_split in summary["issues"].items():
-        click.echo(f"{code:20s} " + ", ".join(f"{s} {n}" for s, n in by_split.items()))
+        result(f"{code:20s} " + ", ".join(f"{s} {n}" for s, n in by_split.items()))
         for r in [r for r in ds.records if code in r.issues][:show]:
             d = next((x for x in r.details if x.startswith(code)), code)
-            click.echo(f"    {r.source}  {r.file_name}: {d.split(': ', 1)[-1]}")
+            result(f"    {r.source}  {r.file_name}: {d.split(': ', 1)[-1]}")

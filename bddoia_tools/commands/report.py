@@ -7,8 +7,9 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import force_option, out_option
+from bddoia_tools.cli import echo_err, force_option, out_option
 from bddoia_tools.errors import ConfigError
+from bddoia_tools.progress import result
 
 
 def parse_run(text: str) -> tuple[str | None, Path]:
@@ -71,9 +72,9 @@ def report(audit: Path | None, out: Path, clean_dir: Path | None, splits_dir: Pa
                        eval_split=eval_split, ablation=ablation)
     res = build_report(cfg, out, force=force)
     for n in res.notices:
-        click.echo(f"note: {n}", err=True)
+        echo_err(f"note: {n}")
     empty = {k: v for k, v in res.sections.items() if v != "ok"}
-    click.echo(f"wrote {res.index} ({len(res.figures)} figure files) in "
+    result(f"wrote {res.index} ({len(res.figures)} figure files) in "
                f"{time.perf_counter() - t0:.1f} s")
     for k, why in empty.items():
-        click.echo(f"  section {k}: empty ({why})")
+        result(f"  section {k}: empty ({why})")

@@ -11,6 +11,7 @@ import click
 from bddoia_tools.cli import force_option, label_map_option, seed_option
 from bddoia_tools.errors import ConfigError
 from bddoia_tools.labels import load_label_map
+from bddoia_tools.progress import result
 from bddoia_tools.schema import SPLITS
 from bddoia_tools.splits import (
     DEFAULT_RATIOS,
@@ -72,8 +73,8 @@ def splits(out: Path, mode: str, ratios: tuple[float, float, float] | None, seed
     lm = load_label_map(label_map)
     config = SplitConfig(mode=mode, ratios=ratios or DEFAULT_RATIOS, seed=seed,
                          leak_policy=leak_policy or "move")
-    result = run_splits(out, config, force=force, label_map=lm)
-    _summary(result, time.perf_counter() - t0)
+    res = run_splits(out, config, force=force, label_map=lm)
+    _summary(res, time.perf_counter() - t0)
 
 
 def _leak_line(doc: dict[str, Any]) -> str:
@@ -84,37 +85,37 @@ def _leak_line(doc: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
-def _summary(result: SplitResult, seconds: float) -> None:
-    leak, dist = result.leakage, result.distribution
-    cfg = result.config
+def _summary(res: SplitResult, seconds: float) -> None:
+    leak, dist = res.leakage, res.distribution
+    cfg = res.config
     how = (f"ratios {','.join(str(r) for r in cfg.ratios)}, seed {cfg.seed}"
            if cfg.mode == "resplit" else f"leak policy {cfg.leak_policy}")
-    click.echo(f"mode {cfg.mode} ({how}): {leak['records']['kept_in_manifest']} kept records "
+    result(f"mode {cfg.mode} ({how}): {leak['records']['kept_in_manifest']} kept records "
                f"in {leak['groups']} groups")
-    n = sum(result.sizes.values())
-    click.echo("sizes: " + ", ".join(
-        f"{s} {result.sizes[s]} ({100 * result.sizes[s] / n:.1f}%)" if n else f"{s} 0"
+    n = sum(res.sizes.values())
+    result("sizes: " + ", ".join(
+        f"{s} {res.sizes[s]} ({100 * res.sizes[s] / n:.1f}%)" if n else f"{s} 0"
         for s in SPLITS))
-    click.echo("")
+    result("")
     head = f"{'label':<5} {'name':<30} {'total':>6}" + "".join(f" {s:>15}" for s in SPLITS)
-    click.echo(head)
-    click.echo("-" * len(head))
+    result(head)
+    result("-" * len(head))
     for lab in dist["labels"]:
         cells = "".join(
             f" {lab['count'][s]:>7} {100 * lab['share'][s]:>6.1f}%" for s in SPLITS
         )
-        click.echo(f"{lab['code']:<5} {lab['name'][:30]:<30} {lab['total']:>6}{cells}")
-    click.echo(f"(count and share of the split's images; largest gap between a split's share of "
+        result(f"{lab['code']:<5} {lab['name'][:30]:<30} {lab['total']:>6}{cells}")
+    result(f"(count and share of the split's images; largest gap between a split's share of "
                f"a label and of the records: {100 * dist['max_deviation']:.1f} points)")
-    click.echo("")
-    click.echo(f"leakage in the released splits: {_leak_line(leak['input'])}")
+    result("")
+    result(f"leakage in the released splits: {_leak_line(leak['input'])}")
     if leak["repairs"]["count"]:
         verb = "moved" if cfg.leak_policy == "move" else "dropped"
         n_rec = leak["records"][f"{verb}_for_leakage"]
-        click.echo(f"repaired {leak['repairs']['count']} leaking groups: {verb} {n_rec} records "
+        result(f"repaired {leak['repairs']['count']} leaking groups: {verb} {n_rec} records "
                    f"(majority split; ties {' > '.join(TIE_PRIORITY)})")
-    click.echo(f"leakage after splitting: {_leak_line(leak['output'])}"
+    result(f"leakage after splitting: {_leak_line(leak['output'])}"
                f"{' (certified)' if leak['certified'] else ''}")
-    for note in result.notices:
-        click.echo(f"note: {note}")
-    click.echo("wrote " + ", ".join(str(p) for p in result.written) + f" in {seconds:.1f} s")
+    for note in res.notices:
+        result(f"note: {note}")
+    result("wrote " + ", ".join(str(p) for p in res.written) + f" in {seconds:.1f} s")

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import force_option, seed_option, workers_option, wxh_callback
+from bddoia_tools.progress import result
 
 # Mirrors of bddoia_tools.synth.NOISE_MODELS / MAX_*_RATE (that module imports OpenCV, which
 # `bddoia --help` must not load); tests/test_synth.py asserts they are equal.
@@ -55,19 +56,19 @@ def synth(out: Path, n: int, seed: int, size: tuple[int, int], no_defects: bool,
     s = generate(out, n=n, seed=seed, size=size, defects=not no_defects, workers=workers,
                  force=force, noise=noise, noise_rate=noise_rate, ambiguous_rate=ambiguous_rate)
     per_split = ", ".join(f"{k} {v}" for k, v in s["images"].items())
-    click.echo(f"Wrote {s['files']} image files to {Path(s['out']) / 'data'} "
+    result(f"Wrote {s['files']} image files to {Path(s['out']) / 'data'} "
                f"({s['size'][0]}x{s['size'][1]}); image entries: {per_split}; "
                f"{s['reason_rows']} reason rows.")
     if s["defects"]:
         planted = ", ".join(f"{k} {v}" for k, v in s["defects"].items())
-        click.echo(f"Planted defects: {planted}.")
+        result(f"Planted defects: {planted}.")
     else:
-        click.echo("Planted defects: none.")
-    click.echo(f"Also {s['flipped_labels']} flipped labels, {s['ambiguous']} ambiguous scenes, "
+        result("Planted defects: none.")
+    result(f"Also {s['flipped_labels']} flipped labels, {s['ambiguous']} ambiguous scenes, "
                f"{s['hard_negatives']} hard-negative pairs, {s['shared_videos']} shared videos; "
                f"{s['boxes']} boxes.")
     if s["noise"] == "annotator":
         kinds = ", ".join(f"{k} {v}" for k, v in s["label_noise"].items()) or "none"
-        click.echo(f"Annotator label noise: {kinds}.")
-    click.echo(f"Truth in {Path(s['out']) / 'truth.json'}; took {s['seconds']:.1f} s "
+        result(f"Annotator label noise: {kinds}.")
+    result(f"Truth in {Path(s['out']) / 'truth.json'}; took {s['seconds']:.1f} s "
                f"with {s['workers']} workers.")

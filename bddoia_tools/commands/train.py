@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import echo_err, force_option, label_map_option, seed_option, wxh_callback
+from bddoia_tools.progress import result
 from model.heads import list_heads
 from model.options import EDL_LOSSES, EVIDENCE_FUNCTIONS, REDUCTIONS
 from model.registry import list_models
@@ -121,4 +122,4 @@ def train(splits_dir, out, config_file, no_cache, resume, force, seed, label_map
     echo_err(f"best epoch {s.best_epoch}: {s.monitor} {s.best_score:.4f}; "
              f"val action F1all {s.val.get('val_action_F1all', float('nan')):.3f}, "
              f"explanation F1all {s.val.get('val_reason_F1all', float('nan')):.3f}")
-    click.echo(s.best_checkpoint)
+    result(s.best_checkpoint)
