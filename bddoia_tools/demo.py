@@ -47,15 +47,18 @@ STAGES: tuple[str, ...] = ("synth", "clean", "splits", "train phase 1", "audit",
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """The demo's settings; the defaults fit n = 2000 into 10 minutes on 2 CPU cores."""
+    """The demo's settings; the defaults fit n = 2000 into about 3 minutes on 2 quiet CPU cores."""
 
     out: Path
     n: int = 2000  # synthetic image file names over all splits
     seed: int = 0
-    # Phase 1: 80 epochs is the budget that fits the 10-minute limit (later epochs take ~1 s at
-    # n = 2000); the checkpoint phase 2 starts from is the epoch with the best val AUC
-    # (early_stop val_auc, patience = epochs), so val, not test, picks the epoch.
-    epochs_phase1: int = 80
+    # Phase 1: 30 epochs at lr 4e-3 (x0.1 after 20) fit the 3-minute target on 2 quiet cores
+    # (~4.5 CPU-s per epoch at 160x96). Chosen on val with seed 0 (docs/MODEL.md, "The demo's
+    # schedule"): val AUC 0.849 / action F1all 0.875, against 0.851 / 0.872 for 40 epochs at
+    # 2e-3 and 0.897 / 0.890 for the earlier 80 epochs at 2e-3 (~2.9x the CPU time). The
+    # checkpoint phase 2 starts from is the epoch with the best val AUC (early_stop val_auc,
+    # patience = epochs).
+    epochs_phase1: int = 30
     # Phase 2: the lr `bddoia ablate` chose on val (benchmarks/bench_phase2.py, docs/MODEL.md
     # "Phase-2 ablation"): the control's val action F1all picked 5e-4 over 1e-4 on both the
     # noisy and the clean set; 8 epochs as there, best epoch on val AUC. Measured with the frozen
@@ -67,7 +70,7 @@ class DemoConfig:
     synth_size: tuple[int, int] = (320, 180)
     image_size: tuple[int, int] = (160, 96)  # model input (W, H)
     batch_size: int = 16
-    lr: float = 2e-3  # phase 1
+    lr: float = 4e-3  # phase 1 (see epochs_phase1)
     lr_phase2: float = 5e-4  # chosen on val by `bddoia ablate` (see epochs_phase2)
     hidden: int = 64
     width: int = 32  # tiny backbone width

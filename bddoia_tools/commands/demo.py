@@ -7,18 +7,22 @@ from pathlib import Path
 import click
 
 from bddoia_tools.cli import echo_err, force_option, seed_option, workers_option
+from bddoia_tools.demo import DemoConfig
 from bddoia_tools.progress import result
+
+_DEFAULTS = DemoConfig(out=Path("demo"))
 
 
 @click.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo"),
               show_default=True, help="Folder for every stage's output.")
-@click.option("--n", type=click.IntRange(min=50), default=2000, show_default=True,
-              help="Synthetic images (320x180; 2000 run in under 10 minutes on 2 CPU cores).")
-@click.option("--epochs", type=click.IntRange(min=1), default=80, show_default=True,
-              help="Phase-1 epochs.")
-@click.option("--epochs-phase2", type=click.IntRange(min=1), default=8, show_default=True,
-              help="Phase-2 epochs.")
+@click.option("--n", type=click.IntRange(min=50), default=_DEFAULTS.n, show_default=True,
+              help="Synthetic images (320x180; the default runs in about 3 minutes on 2 quiet "
+                   "CPU cores).")
+@click.option("--epochs", type=click.IntRange(min=1), default=_DEFAULTS.epochs_phase1,
+              show_default=True, help="Phase-1 epochs.")
+@click.option("--epochs-phase2", type=click.IntRange(min=1), default=_DEFAULTS.epochs_phase2,
+              show_default=True, help="Phase-2 epochs.")
 @click.option("--explain", "n_explain", type=click.IntRange(min=0), default=3, show_default=True,
               help="Explanation figures of the most ambiguous test images.")
 @seed_option()
@@ -36,7 +40,7 @@ def demo(out: Path, n: int, epochs: int, epochs_phase2: int, n_explain: int, see
       bddoia demo --out demo
       bddoia demo --out /tmp/quick --n 200 --epochs 1 --epochs-phase2 1
     """
-    from bddoia_tools.demo import DemoConfig, format_summary, run_demo
+    from bddoia_tools.demo import format_summary, run_demo
 
     cfg = DemoConfig(out=out, n=n, seed=seed, epochs_phase1=epochs, epochs_phase2=epochs_phase2,
                      workers=workers, explain=n_explain, force=force)
