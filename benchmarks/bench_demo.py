@@ -118,15 +118,22 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-demo"))
     ap.add_argument("--n", type=int, default=2000, help="synthetic images")
     ap.add_argument("--epochs", type=int, default=None,
-                    help="phase-1 epochs (default: the demo's 80; train: 4)")
-    ap.add_argument("--epochs-phase2", type=int, default=5)
+                    help="phase-1 epochs (default: the demo's own default; train: 4)")
+    ap.add_argument("--epochs-phase2", type=int, default=None,
+                    help="phase-2 epochs (default: the demo's own default)")
     ap.add_argument("--baseline-src", type=Path, default=None,
                     help="another checkout to run the same way (e.g. main before this change)")
     ap.add_argument("--pin", action="store_true",
                     help="pin the run and the busy processes to the same 2 CPUs")
     a = ap.parse_args()
+    sys.path.insert(0, str(HERE))
+    from bddoia_tools.demo import DemoConfig
+
+    defaults = DemoConfig(out=a.work)
     if a.epochs is None:
-        a.epochs = 80 if a.what == "demo" else 4
+        a.epochs = defaults.epochs_phase1 if a.what == "demo" else 4
+    if a.epochs_phase2 is None:
+        a.epochs_phase2 = defaults.epochs_phase2
     a.work.mkdir(parents=True, exist_ok=True)
     what = (f"bddoia demo --n {a.n} --epochs {a.epochs} --epochs-phase2 {a.epochs_phase2}"
             if a.what == "demo" else
@@ -147,6 +154,12 @@ def main() -> None:
             b["cpu"] / q["cpu"])) + f"{q['load'][0]:7.1f}/{b['load'][0]:.1f}".rjust(13))
     print("\ntargets: wall ratio <= 3 (fair share beside two busy processes on 2 CPUs: 2), "
           "cpu ratio ~1 (no spinning); demo <= 180 s quiet, <= 360 s busy on 2 cores")
+    if a.what == "demo":
+        q, b = rows[0]["quiet"]["wall"], rows[0]["busy"]["wall"]
+        print(f"this checkout: quiet {q:.0f} s ({'met' if q <= 180 else 'not met'}), busy "
+              f"{b:.0f} s ({'met' if b <= 360 else 'not met'}), ratio {b / q:.2f} "
+              f"({'met' if b / q <= 3 else 'not met'}); 'quiet' = without our two busy "
+              f"processes, at the load average printed above")
 
 
 if __name__ == "__main__":
