@@ -215,7 +215,9 @@ class Audit:
         if self._parts["image_scores"]:
             img = self.table("image_scores")
             out["images"] = {s: int(n) for s, n in img["split"].value_counts().items()}
-            out["uncertain"] = int(img["uncertain"].sum())
+            # None, not 0, when u is unknown (an audit of probabilities without Beta parameters)
+            unc = img["uncertain"]
+            out["uncertain"] = None if unc.isna().all() and len(unc) else int(unc.sum())
         return out
 
 

@@ -80,6 +80,10 @@ def test_probabilities_only_null_what_needs_beta(runs):
         assert ls[c].isna().all(), c
     img = _read(root / "prob", "image_scores")
     assert img["u_score"].isna().all() and img["uncertain"].isna().all()
+    from bddoia_tools import load_audit
+
+    assert load_audit(root / "prob").summary()["uncertain"] is None  # unknown, not 0
+    assert isinstance(load_audit(root / "ref").summary()["uncertain"], int)
     assert img["mutual_info_mean"].isna().all() and img["u_max_actions"].isna().all()
     ref_img = _read(root / "ref", "image_scores")
     np.testing.assert_allclose(img["h_score"], ref_img["h_score"], rtol=0, atol=1e-12)
