@@ -44,15 +44,17 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",")]
     runs = {s: run_seed(a.work, s, a.reuse) for s in seeds}
-    print(f"\nbddoia demo, test split, seeds {', '.join(map(str, seeds))}: mean ± sd [min, max]")
-    print(f"{'run':8s} " + " ".join(f"{c:>20s}" for c in SHORT))
+    print(f"\nbddoia demo, test split, seeds {', '.join(map(str, seeds))}: mean ± sd over seeds")
+    print(f"{'run':8s} " + " ".join(f"{c:>11s}" for c in SHORT))
     for run in ("phase 1", "phase 2"):
         cells = []
         for c in COLUMNS:
             v = [float(runs[s]["metrics"][run][c]) for s in seeds]
             sd = statistics.stdev(v) if len(v) > 1 else 0.0
-            cells.append(f"{statistics.mean(v):.3f}±{sd:.3f} [{min(v):.2f},{max(v):.2f}]")
-        print(f"{run:8s} " + " ".join(f"{x:>20s}" for x in cells))
+            cells.append(f"{statistics.mean(v):.3f}±{sd:.3f}")
+        print(f"{run:8s} " + " ".join(f"{x:>11s}" for x in cells))
+        f1 = [float(runs[s]["metrics"][run]["action_F1all"]) for s in seeds]
+        print(f"{'':8s} action F1all per seed: " + ", ".join(f"{x:.3f}" for x in f1))
     diff = [float(runs[s]["metrics"]["phase 2"]["action_F1all"])
             - float(runs[s]["metrics"]["phase 1"]["action_F1all"]) for s in seeds]
     print("phase 2 - phase 1, action F1all per seed: "
