@@ -340,7 +340,8 @@ def apply_corrections(root: str | Path, corrections: str | Path, out: str | Path
     for folder in sorted({out, *(t.parent for t in tables)}):
         sweep_stale_temps(folder)  # a killed earlier apply's temps
     # incomplete until the last file is written (a full disk leaves nothing complete-looking)
-    begin_outputs(out, COMMAND, [t.relative_to(out).as_posix() for t in tables])
+    # (images included: a re-run with --force after a killed run may replace the links it made)
+    begin_outputs(out, COMMAND, [t.relative_to(out).as_posix() for t in [*tables, *images]])
     linked: dict[str, int] = defaultdict(int)
     written_images: list[Path] = []
     for split in ds.splits:

@@ -28,6 +28,7 @@ from typing import Any
 
 from bddoia_tools.errors import AnnotationError, LayoutError
 from bddoia_tools.labels import N_ACTIONS, N_REASONS
+from bddoia_tools.outputs import unfinished_writer
 from bddoia_tools.schema import SPLITS, Issue, actions_file, reasons_file
 
 _VIDEO_SUFFIX = re.compile(r"_\d+$")
@@ -617,6 +618,11 @@ def read_dataset(
             raise LayoutError(f"unknown split {split!r}; splits are {', '.join(SPLITS)}")
         ap, rp = layout.actions_path(split), layout.reasons_path(split)
         a_ok, r_ok = ap.is_file(), rp.is_file()
+        for f in (ap, rp):
+            if (cmd := unfinished_writer(f)) is not None:
+                raise LayoutError(f"{f}: written by a `bddoia {cmd}` run that did not finish "
+                                  f"(killed, or the disk filled); re-run `bddoia {cmd}` with "
+                                  "--force to write the dataset again")
         if not a_ok and not r_ok:
             notices.append(f"split {split}: no annotation files in {layout.annotations_dir}")
             continue

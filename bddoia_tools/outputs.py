@@ -371,6 +371,22 @@ def require_complete(path: str | Path, *, verify: bool = True) -> None:
                 "--force to write it again")
 
 
+def unfinished_writer(path: str | Path) -> str | None:
+    """The command whose run writing ``path`` never finished (its marker lists ``path`` and still
+    says incomplete), or None. Unlike :func:`require_complete`, sizes are not compared: a file
+    a person edited after a finished run (a hand-fixed label in `bddoia apply`'s JSON) reads."""
+    p = Path(path)
+    folder = p.parent
+    if not folder.is_dir():
+        return None
+    for m in sorted(folder.glob(f"{MARKER_PREFIX}*{MARKER_SUFFIX}")):
+        command = m.name[len(MARKER_PREFIX):-len(MARKER_SUFFIX)]
+        doc = read_marker(folder, command)
+        if doc is not None and p.name in doc["files"] and doc.get("complete") is False:
+            return command
+    return None
+
+
 __all__ = [
     "add_owned",
     "begin_outputs",
@@ -385,5 +401,6 @@ __all__ = [
     "read_marker",
     "remove_owned",
     "require_complete",
+    "unfinished_writer",
     "write_marker",
 ]

@@ -265,3 +265,34 @@ def test_force_never_replaces_files_apply_did_not_write(dataset, tmp_path):
     assert res.exit_code == 1 and "was not written by `bddoia apply`" in res.output
     assert (new / "data" / "train0001.png").read_bytes() == b"a user's file"
     assert (new / "notes.txt").read_text() == "mine"
+
+
+def test_an_unfinished_apply_is_refused_by_readers_a_hand_edit_is_not(dataset, tmp_path,
+                                                                      monkeypatch):
+    import bddoia_tools.apply as AP
+    from bddoia_tools.errors import LayoutError
+    from bddoia_tools.oia_format import read_dataset
+
+    fixes = _csv(tmp_path / "f.csv", [{"split": "val", "file_name": "val0000.png",
+                                       "label": "A1", "value": 1}])
+    new = tmp_path / "new"
+
+    def disk_full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    # killed after the JSONs, before the change log: the JSONs look whole, the run did not end
+    monkeypatch.setattr(AP, "write_parquet", disk_full)
+    with pytest.raises(OSError):
+        AP.apply_corrections(dataset, fixes, new)
+    monkeypatch.undo()
+    assert (new / "val_25k_images_actions.json").is_file()
+    with pytest.raises(LayoutError, match=r"written by a `bddoia apply` run that did not finish.*"
+                                          r"re-run `bddoia apply` with --force"):
+        read_dataset(new)
+    res = CliRunner().invoke(cli, ["clean", str(new), "--out", str(tmp_path / "c")])
+    assert res.exit_code == 1 and "did not finish" in res.output and "Traceback" not in res.output
+    # a finished run reads, also after a person edited its JSON by hand (size changed)
+    AP.apply_corrections(dataset, fixes, new, force=True)
+    f = new / "val_25k_images_actions.json"
+    f.write_text(f.read_text() + "\n")
+    assert len(read_dataset(new).records) == 36  # train 16, val 12, test 8
