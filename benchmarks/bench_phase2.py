@@ -13,6 +13,11 @@ CI of each variant minus the control, and from the synth truth:
   push on the label errors;
 - for SP runs, how far the per-action selector/head copies moved apart (``sp_spread_*``).
 
+``--rw-only`` runs only phase 1 and its audit per seed on the noisy set (minutes, not the
+whole ablation) and prints the RW weights of the planted errors, per planted kind and rule;
+``--folds K`` audits out of fold (``bddoia audit --folds K``) and ``--mislabeled`` /
+``--weight-mislabeled`` set the audit's RW options.
+
 Bar (issue 13): on the noisy set "all" beats the control on action F1all with the CI's lower
 bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS; it never
 tunes on test.
@@ -49,26 +54,72 @@ def prepare(work: Path, name: str, n: int, size: str, seed: int) -> Path:
     return splits
 
 
-def mislabeled_weights(ablate_out: Path, synth: Path, seeds: int) -> list[dict]:
-    """Mean RW weight of the planted mislabeled train images (and of the others), per seed."""
+def mislabeled_weights(ablate_out: Path, synth: Path, seeds: int,
+                       audit_name: str = "audit") -> list[dict]:
+    """Mean RW weight of the planted mislabeled train images (and of the others), per seed,
+    with the rule counts of the planted ones and their mean weight per planted kind."""
     from bddoia_tools.synth import load_truth
     from pipelines.train import read_phase2_table
 
     truth = load_truth(synth)
-    bad = set(truth.loc[truth["split"] == "train", "file_name"].astype(str))
+    tr = truth[truth["split"] == "train"]
+    kind_of = dict(zip(tr["file_name"].astype(str), tr["kind"].astype(str), strict=True))
     rows = []
     for s in range(seeds):
-        p = ablate_out / f"seed{s}" / "audit" / "reweighting"
+        p = ablate_out / f"seed{s}" / audit_name / "reweighting"
         if not p.exists():
             continue
         rw = read_phase2_table(p, "reweighting table")
-        is_bad = rw["file_name"].astype(str).isin(bad)
+        is_bad = rw["file_name"].astype(str).isin(set(kind_of))
         rules = rw[is_bad]["rule"].value_counts().to_dict()
+        bad = rw[is_bad].assign(kind=rw.loc[is_bad, "file_name"].astype(str).map(kind_of))
         rows.append({"seed": s, "n_mislabeled": int(is_bad.sum()),
                      "mean_weight_mislabeled": float(rw.loc[is_bad, "weight"].mean()),
                      "mean_weight_other": float(rw.loc[~is_bad, "weight"].mean()),
-                     "rules_mislabeled": {str(k): int(v) for k, v in rules.items()}})
+                     "rules_mislabeled": {str(k): int(v) for k, v in rules.items()},
+                     "rules_all": {str(k): int(v) for k, v in rw["rule"].value_counts().items()},
+                     "by_kind": {str(k): [len(g), round(float(g["weight"].mean()), 3),
+                                          {str(r): int(c) for r, c in
+                                           g["rule"].value_counts().items()}]
+                                 for k, g in bad.groupby("kind")}})
     return rows
+
+
+def rw_only(a, splits: Path, out: Path) -> None:
+    """Phase 1 and its audit per seed (no phase 2): the RW weights of the planted errors."""
+    from pipelines import audit as A
+    from pipelines.ablate import AblateConfig, _phase1
+
+    cfg = AblateConfig(splits_dir=splits, out=out, seeds=a.seeds, image_size=(160, 96),
+                       hidden=a.hidden, freeze_backbone=not a.trainable,
+                       boxes=a.work / "noisy" / "synth" / "boxes.parquet", epochs_phase1=a.epochs,
+                       lr_phase1=a.lr, force=True)
+    rules = A.AuditRules(mislabeled=a.mislabeled, weight_mislabeled=a.weight_mislabeled,
+                         mislabeled_mass=a.mislabeled_mass)
+    audit_name = f"audit_folds{a.folds}" if a.folds else "audit"
+    for seed in range(a.seeds):
+        t0 = time.perf_counter()
+        p1 = out / f"seed{seed}" / "phase1"
+        s1 = _phase1(cfg, seed, p1) if not (p1 / "summary.json").is_file() or not a.reuse \
+            else json.loads((p1 / "summary.json").read_text())
+        best = s1["best_checkpoint"] if isinstance(s1, dict) else s1.best_checkpoint
+        A.run_audit(A.AuditConfig(checkpoint=Path(best), splits_dir=splits,
+                                  out=out / f"seed{seed}" / audit_name, splits=("train", "val"),
+                                  augment=False, folds=a.folds, rules=rules, force=True))
+        print(f"  seed {seed}: phase 1 + audit {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr, flush=True)
+    print(f"RW of the planted mislabeled train images (phase 1 {a.epochs} epochs, audit folds "
+          f"{a.folds or 'none (in-sample)'}, mislabeled {a.mislabeled} "
+          f"{a.weight_mislabeled:g}, mislabeled_mass {a.mislabeled_mass:g}):")
+    ws = []
+    for r in mislabeled_weights(out, a.work / "noisy" / "synth", a.seeds, audit_name):
+        ws.append(r["mean_weight_mislabeled"])
+        print(f"  seed {r['seed']}: {r['n_mislabeled']} images, mean weight "
+              f"{r['mean_weight_mislabeled']:.3f} (others {r['mean_weight_other']:.3f}); rules "
+              f"{r['rules_mislabeled']}; all train images: {r['rules_all']}\n    by planted kind [n, mean weight, rules]: "
+              f"{r['by_kind']}")
+    print(f"  mean over seeds {sum(ws) / max(len(ws), 1):.3f}; every seed < 1: "
+          f"{'PASS' if ws and max(ws) < 1 else 'MISS'}")
 
 
 def main() -> None:
@@ -87,8 +138,21 @@ def main() -> None:
     ap.add_argument("--augment-max", type=int, default=150)
     ap.add_argument("--trainable", action="store_true",
                     help="train the tiny CNN too (default: frozen, cached features)")
+    ap.add_argument("--rw-only", action="store_true",
+                    help="noisy set only: phase 1 + audit per seed, the planted errors' RW weights")
+    ap.add_argument("--folds", type=int, default=0, help="--rw-only: audit out of fold (K)")
+    ap.add_argument("--mislabeled", default="down", choices=("down", "exclude"))
+    ap.add_argument("--weight-mislabeled", type=float, default=0.25)
+    ap.add_argument("--mislabeled-mass", type=float, default=0.9)
+    ap.add_argument("--reuse", action="store_true", help="--rw-only: keep finished phase-1 runs")
+    ap.add_argument("--out-name", default=None, help="--rw-only: folder under WORK/noisy")
     a = ap.parse_args()
     from pipelines.ablate import AblateConfig, run_ablation
+
+    if a.rw_only:
+        splits = prepare(a.work, "noisy", a.n, a.size, 0)
+        rw_only(a, splits, a.work / "noisy" / (a.out_name or "rw_only"))
+        return
 
     report = {}
     t_all = time.perf_counter()

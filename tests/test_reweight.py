@@ -59,3 +59,28 @@ def test_bad_mislabeled_option_is_refused():
         AuditRules(mislabeled="keep").validate()
     with pytest.raises(ConfigError, match="weight_mislabeled"):
         AuditRules(weight_mislabeled=1.5).validate()
+
+
+def test_confident_contradiction_is_in_scope_and_at_the_mass_level():
+    """m = the Beta mass on the other side of 1/2 from the annotation; RW's flag needs
+    m >= mislabeled_mass on a label of the scope (actions here), not m > 0.5 on any label."""
+    from scipy.special import betainc
+
+    from pipelines.audit import AuditRules
+    from pipelines.audit.reweight import confident_contradiction
+
+    y = np.zeros((3, 25), np.int8)
+    alpha, beta = np.ones((3, 25)), np.full((3, 25), 9.0)  # every label: confidently 0
+    y[0, 2] = 1  # image 0: annotated left turn, Beta(1, 9) -> m = P(θ < 1/2) = 1 - 0.5^9
+    y[1, 10] = 1  # image 1: a contradicted explanation (out of the action scope)
+    y[2, 3] = 1  # image 2: annotated right turn, the evidence only leans against it
+    alpha[2, 3], beta[2, 3] = 3.0, 4.0  # m = P(θ < 1/2) under Beta(3, 4) = 0.65625
+    assert betainc(3.0, 4.0, 0.5) == pytest.approx(0.65625)
+    hit = confident_contradiction(y, alpha, beta, [0, 1, 2, 3], 0.9)
+    assert hit.shape == (3, 25) and np.nonzero(hit) == (np.array([0]), np.array([2]))
+    assert confident_contradiction(y, alpha, beta, list(range(25)), 0.9).any(1).tolist() == \
+        [True, True, False]
+    assert confident_contradiction(y, alpha, beta, [0, 1, 2, 3], 0.6).any(1).tolist() == \
+        [True, False, True]
+    with pytest.raises(ConfigError, match="mislabeled_mass"):
+        AuditRules(mislabeled_mass=0.4).validate()

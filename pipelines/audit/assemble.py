@@ -17,14 +17,19 @@ from bddoia_tools.schema import SPLITS
 from pipelines.audit.ambiguity import DuplicateConflict, ambiguity_table, find_ambiguity
 from pipelines.audit.augment import VariantScorer, augmentation_rows, search_augmentations
 from pipelines.audit.config import DEFAULT_RULES, AuditRules
-from pipelines.audit.reweight import reweight, reweight_evidence, reweighting_table
+from pipelines.audit.reweight import (
+    confident_contradiction,
+    reweight,
+    reweight_evidence,
+    reweighting_table,
+)
 from pipelines.audit.schema import (
     AUGMENTATION_SCHEMA,
     F64,
     IMAGE_SCORES_SCHEMA,
-    KIND_LIKELY_MISLABELED,
     LABEL_SCORES_SCHEMA,
     REWEIGHTING_SCHEMA,
+    SCOPES,
     STR,
     TABLES,
     TRAINING_DYNAMICS_SCHEMA,
@@ -166,13 +171,12 @@ def audit_scored(
         img["ambiguous_scene"] = amb_scene
         sel = np.zeros(s.n, dtype=bool)
         if split == "train":
+            hit = confident_contradiction(s.y, s.alpha, s.beta, list(SCOPES[rules.scope]),
+                                          rules.mislabeled_mass, s.dyn_confidence,
+                                          rules.dynamics_weight)  # (N, 25)
             w, rule = reweight(img["wrong"], img["uncertain"], img["high_entropy"], rules,
-                               mislabeled=cd)
-            contradicted = [""] * s.n
-            pos = {str(f): i for i, f in enumerate(s.file_name)}
-            for r in rows:
-                if r["kind"] == KIND_LIKELY_MISLABELED:
-                    contradicted[pos[r["file_name"]]] = ",".join(r["labels"])
+                               mislabeled=hit.any(axis=1))
+            contradicted = [",".join(label_map.codes[j] for j in np.nonzero(h)[0]) for h in hit]
             rw.append(reweighting_table(split, s.file_name, w, rule, reweight_evidence(
                 img, u_t.value, h_t.value, contradicted)))
             cand = augmentation_rows(img, img["uncertain"], rules.augment_max)

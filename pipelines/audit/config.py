@@ -73,6 +73,10 @@ class AuditRules:
     # "down" gives them weight_mislabeled (raw), "exclude" weight 0 (left out of phase 2)
     mislabeled: str = "down"
     weight_mislabeled: float = 0.25
+    # ... where "likely mislabeled" for RW = the mislabel score m (likely_mislabeled's per-label
+    # Beta mass on the other side of 1/2) >= mislabeled_mass on a label of `scope`: a confident
+    # contradiction of a label RW reads (m > 0.5 on any label fires on most images; docs/MODEL.md)
+    mislabeled_mass: float = 0.9
     weight_min: float = 0.1  # clip range of the normalised weights
     weight_max: float = 10.0
     augment_max: int | None = None  # most uncertain train images searched (None: all uncertain)
@@ -98,6 +102,10 @@ class AuditRules:
             raise ConfigError(f"u_method {self.u_method!r} is not one of {U_METHODS}")
         if self.mislabeled not in MISLABELED_MODES:
             raise ConfigError(f"mislabeled {self.mislabeled!r} is not one of {MISLABELED_MODES}")
+        if not 0.5 <= self.mislabeled_mass <= 1.0:
+            raise ConfigError("mislabeled_mass must be in [0.5, 1]: the Beta mass on the other "
+                              "side of 1/2 from the annotation that counts as a confident "
+                              "contradiction")
         if not 0 < self.weight_mislabeled <= 1.0:
             raise ConfigError("weight_mislabeled must be in (0, 1]: a likely mislabeled image is "
                               "never up-weighted")

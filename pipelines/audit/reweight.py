@@ -31,6 +31,30 @@ def normalise_weights(raw: np.ndarray, lo: float, hi: float, iters: int = 100) -
     return w
 
 
+def confident_contradiction(y: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
+                            scope_idx: list[int], level: float,
+                            dyn_confidence: np.ndarray | None = None,
+                            dynamics_weight: float = 0.0) -> np.ndarray:
+    """``(N, L)`` bool, any over a row = the image's flag: the model confidently contradicts the annotation of some label that RW's
+    rule reads — a label of ``scope_idx`` (the audit's scope, the labels of ``wrong`` and
+    ``u_score``) whose mislabel score m (the ``likely_mislabeled`` kind's per-label m: the Beta
+    mass on the other side of 1/2 from the annotation, blended with training dynamics where
+    recorded; :func:`pipelines.noise_scores.mislabel_label_scores`) is at least ``level``.
+
+    The ``likely_mislabeled`` ranking itself fires at m > 0.5 on any of the 25 labels: with a
+    model that is wrong somewhere on most images, that is most images (93-99 % of train in
+    docs/MODEL.md's measurement), so RW would down-weight nearly everything. RW needs the
+    confident, in-scope part of it.
+    """
+    from pipelines.noise_scores import mislabel_label_scores
+
+    m = mislabel_label_scores(np.asarray(y), np.asarray(alpha), np.asarray(beta),
+                              dyn_confidence, dynamics_weight)
+    in_scope = np.zeros(m.shape[-1], dtype=bool)
+    in_scope[list(scope_idx)] = True
+    return (m >= level) & in_scope
+
+
 def reweight(
     wrong: np.ndarray, uncertain: np.ndarray, high_entropy: np.ndarray, rules: AuditRules,
     mislabeled: np.ndarray | None = None,
@@ -40,8 +64,8 @@ def reweight(
     Only images whose ``u_score`` passes the u threshold (``uncertain``) are reweighted. The
     first rule that applies sets the raw weight:
 
-    1. ``mislabeled_down``: the audit ranks the image likely mislabeled (``mislabeled``: it has
-       a ``likely_mislabeled`` ambiguity row, the ``confident_disagreement`` image flag)
+    1. ``mislabeled_down``: the model confidently contradicts the annotation (``mislabeled``:
+       :func:`confident_contradiction` at ``rules.mislabeled_mass``, any label)
        -> ``weight_mislabeled`` (``rules.mislabeled = "down"``) or 0
        (``"exclude"``), whatever its uncertainty: RW never pushes on an annotation the model
        confidently contradicts;
