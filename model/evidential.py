@@ -98,11 +98,11 @@ def misleading_kl(alpha: torch.Tensor, beta: torch.Tensor, y: torch.Tensor) -> t
     return kl_to_uniform(a_t, b_t)
 
 
-def kl_weight(epoch: int, anneal_epochs: int = KL_ANNEAL_EPOCHS) -> float:
-    """Annealing coefficient ``min(1, epoch / anneal_epochs)`` for 0-based ``epoch``."""
+def kl_weight(epoch: int, anneal_epochs: int = KL_ANNEAL_EPOCHS, scale: float = 1.0) -> float:
+    """KL coefficient ``λ_t = scale · min(1, epoch / anneal_epochs)`` for 0-based ``epoch``."""
     if anneal_epochs <= 0:
-        return 1.0
-    return float(min(1.0, max(0, epoch) / anneal_epochs))
+        return float(scale)
+    return float(scale) * float(min(1.0, max(0, epoch) / anneal_epochs))
 
 
 #: pos_weight of the original OIA action BCE (forward, stop, left, right); both heads use it.
@@ -146,7 +146,7 @@ def _weighted_mean(per_sample: torch.Tensor, sample_weight: torch.Tensor | None)
 def edl_objective(alpha: torch.Tensor, beta: torch.Tensor, y: torch.Tensor, epoch: int, *,
                   kind: str = "digamma", anneal_epochs: int = KL_ANNEAL_EPOCHS,
                   sample_weight: torch.Tensor | None = None, reduction: str = "group_mean",
-                  pos_weight: torch.Tensor | None = None,
+                  pos_weight: torch.Tensor | None = None, kl_scale: float = 1.0,
                   n_actions: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
     """The training objective: per-label loss + annealed misleading KL, reduced over labels.
 
@@ -161,12 +161,13 @@ def edl_objective(alpha: torch.Tensor, beta: torch.Tensor, y: torch.Tensor, epoc
         sample_weight: optional ``(B,)`` weights (phase-2 reweighting).
         reduction: ``group_mean`` or ``sum`` (see :func:`reduce_labels`).
         pos_weight: ``(L,)`` weight of a positive example per label.
+        kl_scale: the KL weight once annealed (``λ_t = kl_scale · min(1, epoch / anneal)``).
 
     Returns:
         ``(loss, per_sample)``: the batch mean (weighted) and the ``(B,)`` per-image objective.
     """
     y = y.to(alpha.dtype)
-    per = edl_loss(alpha, beta, y, kind) + kl_weight(epoch, anneal_epochs) * misleading_kl(
+    per = edl_loss(alpha, beta, y, kind) + kl_weight(epoch, anneal_epochs, kl_scale) * misleading_kl(
         alpha, beta, y
     )
     if pos_weight is None:

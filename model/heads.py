@@ -37,13 +37,15 @@ class Head:
     def objective(self, raw: torch.Tensor, y: torch.Tensor, epoch: int, *,
                   loss: str = "digamma", anneal_epochs: int = KL_ANNEAL_EPOCHS,
                   sample_weight: torch.Tensor | None = None, reduction: str = "group_mean",
-                  pos_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  pos_weight: torch.Tensor | None = None,
+                  kl_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """``(batch loss, per-sample loss (B,))``.
 
         Every head weighs and reduces its per-label loss the same way (docs/MODEL.md, Heads and
         losses): ``(1 + (w_j − 1) y_j) · L_j`` with ``pos_weight`` w (default
         ``evidential.positive_weight()``: [1, 1, 2, 2] on the actions, 1 on the explanations),
         then ``reduction`` (``group_mean``: mean over actions + mean over explanations; ``sum``).
+        ``kl_scale`` is the annealed KL term's full weight (heads without one ignore it).
         """
         raise NotImplementedError
 
@@ -51,7 +53,8 @@ class Head:
         """``(alpha, beta, p)`` of shape ``(B, 25)``; alpha/beta None without evidence."""
         raise NotImplementedError
 
-    def kl_weight(self, epoch: int, anneal_epochs: int = KL_ANNEAL_EPOCHS) -> float:
+    def kl_weight(self, epoch: int, anneal_epochs: int = KL_ANNEAL_EPOCHS,
+                  scale: float = 1.0) -> float:
         """The KL weight of the objective at ``epoch`` (logged per epoch); 0 without a KL term."""
         return 0.0
 
@@ -97,14 +100,14 @@ class EDLHead(Head):
     early_stop = "val_auc"
 
     def objective(self, raw, y, epoch, *, loss="digamma", anneal_epochs=KL_ANNEAL_EPOCHS,
-                  sample_weight=None, reduction="group_mean", pos_weight=None):
+                  sample_weight=None, reduction="group_mean", pos_weight=None, kl_scale=1.0):
         from model import evidential
 
         alpha, beta = evidential.beta_params(raw, self.evidence)
         return evidential.edl_objective(alpha, beta, y, epoch, kind=loss,
                                         anneal_epochs=anneal_epochs, sample_weight=sample_weight,
                                         reduction=reduction, pos_weight=pos_weight,
-                                        n_actions=N_ACTIONS)
+                                        kl_scale=kl_scale, n_actions=N_ACTIONS)
 
     def outputs(self, raw):
         from model import evidential
@@ -112,10 +115,10 @@ class EDLHead(Head):
         alpha, beta = evidential.beta_params(raw, self.evidence)
         return alpha, beta, evidential.probability(alpha, beta)
 
-    def kl_weight(self, epoch, anneal_epochs=KL_ANNEAL_EPOCHS):
+    def kl_weight(self, epoch, anneal_epochs=KL_ANNEAL_EPOCHS, scale=1.0):
         from model import evidential
 
-        return evidential.kl_weight(epoch, anneal_epochs)
+        return evidential.kl_weight(epoch, anneal_epochs, scale)
 
 
 @register_head
@@ -128,7 +131,7 @@ class BCEHead(Head):
     early_stop = "val_loss"
 
     def objective(self, raw, y, epoch, *, loss="digamma", anneal_epochs=KL_ANNEAL_EPOCHS,
-                  sample_weight=None, reduction="group_mean", pos_weight=None):
+                  sample_weight=None, reduction="group_mean", pos_weight=None, kl_scale=1.0):
         from model import evidential
 
         return evidential.bce_objective(raw, y, N_ACTIONS, sample_weight=sample_weight,

@@ -155,6 +155,7 @@ class FitConfig:
     lr_gamma: float = 0.1
     loss: str = "digamma"
     kl_anneal_epochs: int = 10
+    kl_scale: float = 1.0
     kl_offset: int = 0  # phase 2 continues the KL annealing of its init run
     # the main run's objective (TrainConfig.loss_reduction / pos_weight): a fold model is the
     # audited model trained on less data, so it optimises the same loss
@@ -172,6 +173,7 @@ class FitConfig:
                    lr_step=int(tc.get("lr_step") or 10), lr_gamma=float(tc.get("lr_gamma", 0.1)),
                    loss=str(tc.get("loss", "digamma")),
                    kl_anneal_epochs=int(tc.get("kl_anneal_epochs", 10)),
+                   kl_scale=float(tc.get("kl_scale", 1.0)),
                    # runs saved before these options existed trained the paper's summed form
                    loss_reduction=str(tc.get("loss_reduction", "sum")),
                    pos_weight=bool(tc.get("pos_weight", False)),
@@ -232,7 +234,8 @@ def fit_on_features(model, source, rows: np.ndarray, cfg: FitConfig, *,
                                       loss=cfg.loss, anneal_epochs=cfg.kl_anneal_epochs,
                                       sample_weight=b["weight"].to(cfg.device),
                                       reduction=cfg.loss_reduction,
-                                      pos_weight=pos_weight.to(cfg.device))
+                                      pos_weight=pos_weight.to(cfg.device),
+                                      kl_scale=cfg.kl_scale)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -533,7 +533,8 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
             loss, per = model.objective(outp["raw"], b["y"].to(device), kl_epoch, loss=cfg.loss,
                                         anneal_epochs=cfg.kl_anneal_epochs,
                                         sample_weight=b["weight"].to(device),
-                                        reduction=cfg.loss_reduction, pos_weight=pos_weight)
+                                        reduction=cfg.loss_reduction, pos_weight=pos_weight,
+                                        kl_scale=cfg.kl_scale)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -548,12 +549,14 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
         sched.step()
         val = infer(model, src_v, batch_size=cfg.eval_batch_size, device=device, epoch=kl_epoch,
                     loss=cfg.loss, anneal_epochs=cfg.kl_anneal_epochs,
-                    objective_kw={"reduction": cfg.loss_reduction, "pos_weight": pos_weight})
+                    objective_kw={"reduction": cfg.loss_reduction, "pos_weight": pos_weight,
+                                  "kl_scale": cfg.kl_scale})
         u = None if val["alpha"] is None else 2.0 / (val["alpha"] + val["beta"])
         tab = M.classification_table(val_d.y, val["p"], u, label_map=label_map)
         row = {
             "epoch": epoch, "phase": cfg.phase, "lr": lr_used,
-            "kl_weight": model.head_kind.kl_weight(kl_epoch, cfg.kl_anneal_epochs),
+            "kl_weight": model.head_kind.kl_weight(kl_epoch, cfg.kl_anneal_epochs,
+                                                   cfg.kl_scale),
             "train_loss": tot / max(cnt, 1.0), "val_loss": val["loss"],
             "val_auc": _val_auc(val_d.y, val["p"]),
             "val_action_F1all": tab["action_F1all"], "val_reason_F1all": tab["reason_F1all"],

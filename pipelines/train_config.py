@@ -55,7 +55,8 @@ class TrainConfig:
     separate_selectors: bool = False  # SP
     # objective
     loss: str = "digamma"  # EDL loss: digamma | log | mse
-    kl_anneal_epochs: int = 10  # KL weight min(1, epoch / 10)
+    kl_anneal_epochs: int = 10  # KL weight kl_scale * min(1, epoch / 10)
+    kl_scale: float = 1.0  # the KL term's weight once annealed (docs/MODEL.md, Heads and losses)
     # both heads (docs/MODEL.md): group_mean = mean over actions + mean over explanations (the
     # OIA head's); sum = over the 25 labels (the paper's EDL objective)
     loss_reduction: str = "group_mean"
@@ -157,6 +158,8 @@ class TrainConfig:
         if self.loss_reduction not in REDUCTIONS:
             raise ConfigError(f"loss_reduction {self.loss_reduction!r} unknown; choose one of "
                               f"{REDUCTIONS}")
+        if not self.kl_scale >= 0:
+            raise ConfigError(f"kl_scale must be >= 0, got {self.kl_scale}")
         if not self.sp_perturb >= 0:
             raise ConfigError(f"sp_perturb must be >= 0, got {self.sp_perturb}")
         if self.early_stop not in MONITORS:

@@ -81,6 +81,20 @@ def test_misleading_kl_removes_correct_evidence(rand_ab):
 def test_kl_annealing(epoch, want):
     assert E.kl_weight(epoch) == pytest.approx(want)
     assert E.kl_weight(3, anneal_epochs=0) == 1.0
+    assert E.kl_weight(epoch, scale=0.25) == pytest.approx(0.25 * want)
+
+
+def test_kl_scale_weighs_the_kl_term():
+    """``kl_scale`` multiplies the annealed KL: λ_t = kl_scale · min(1, t/10); 0 = data loss only."""
+    g = np.random.default_rng(5)
+    a, b = g.uniform(1, 6, size=(5, 25)), g.uniform(1, 6, size=(5, 25))
+    y = g.integers(0, 2, size=(5, 25)).astype(float)
+    w = np.r_[1, 1, 2, 2, np.ones(21)]
+    for scale in (0.0, 0.1):
+        per = _edl_per_label(a, b, y, scale * 0.3) * (1 + (w - 1) * y)
+        _, per_t = E.edl_objective(_t(a), _t(b), _t(y), epoch=3, kl_scale=scale)
+        np.testing.assert_allclose(per_t.numpy(), per[:, :4].mean(1) + per[:, 4:].mean(1),
+                                   rtol=1e-10)
 
 
 def _edl_per_label(a, b, y, kl_w):

@@ -30,6 +30,9 @@ from model.registry import list_models
 @click.option("--pos-weight/--no-pos-weight", "pos_weight", default=None,
               help="Weigh positive actions [1, 1, 2, 2] (OIA's pos_weight) in both heads "
                    "(default on).")
+@click.option("--kl-scale", type=click.FloatRange(min=0), default=None,
+              help="EDL: weight of the annealed KL term once fully on (default 1; "
+                   "docs/MODEL.md, Heads and losses).")
 @click.option("--sp-perturb", type=click.FloatRange(min=0), default=None,
               help="SP: relative perturbation of each per-action copy at phase-2 start "
                    "(default 0.05; 0 = exact copies).")
