@@ -471,3 +471,109 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
                    f"({secs[-1]:.0f} s, about {np.mean(secs) * (k - f - 1):.0f} s left)")
     check_out_of_fold(folds, trained)
     return CrossFit(alpha, beta, folds, files, secs)
+
+
+# ----------------------------------------------------------------------------- phase 2's re-audit
+
+
+def audit_root_of(reweight: str | Path) -> Path:
+    """The audit folder a reweighting table came from: ``AUDIT`` for ``AUDIT/reweighting`` (the
+    folder of parts) or ``AUDIT/reweighting/part-*.parquet``, else the file's own folder."""
+    p = Path(reweight)
+    if p.is_dir():
+        return p.parent
+    return p.parent.parent if p.parent.name == "reweighting" else p.parent
+
+
+def audit_folds(audit_dir: str | Path, file_names: Sequence[str]) -> np.ndarray | None:
+    """``(N,)`` int16 fold per train image of ``file_names`` from the audit's ``label_scores``
+    (its ``fold`` column), or None when that audit scored train in-sample (or wrote no
+    ``label_scores``).
+
+    Raises:
+        ConfigError: the audit is out of fold but misses some of ``file_names`` (it audited
+            other splits, or only some shards of train).
+    """
+    d = Path(audit_dir) / "label_scores"
+    parts = sorted(d.glob("*.parquet")) if d.is_dir() else []
+    if not parts:
+        return None
+    import pandas as pd
+
+    ls = pd.concat([pq.read_table(f, columns=["split", "file_name", "fold"]).to_pandas()
+                    for f in parts], ignore_index=True)
+    tr = ls[ls["split"] == "train"].drop_duplicates("file_name")
+    if tr.empty or tr["fold"].isna().all():
+        return None
+    fold_of = dict(zip(tr["file_name"].astype(str), tr["fold"], strict=True))
+    missing = [f for f in file_names if str(f) not in fold_of or fold_of[str(f)] is None
+               or (isinstance(fold_of[str(f)], float) and np.isnan(fold_of[str(f)]))]
+    if missing:
+        raise ConfigError(f"{d}: the audit scored train out of fold but has no fold for "
+                          f"{len(missing)} train image(s) (e.g. {missing[0]}); audit every shard "
+                          "of the same train split with --folds, or pass --audit-scores in-sample")
+    return np.array([int(fold_of[str(f)]) for f in file_names], dtype=np.int16)
+
+
+class FoldRefit:
+    """Out-of-fold train scores for ``bddoia train --audit-every`` (phase 2).
+
+    The model being trained has seen every train label, so its own scores of train are
+    in-sample. When the run's RW table came from an out-of-fold audit (``bddoia audit --folds``),
+    each periodic re-audit scores train image i with the model of i's fold instead. Fold model f
+    is trained on cached features of the other folds only, with the recipe of the current model
+    minus the held-out labels: the phase-1 run's settings for its best epoch + 1 epochs (as the
+    audit's fold models; trained once and kept), then, at each round, a copy of it fine-tuned
+    with the phase-2 run's optimiser settings for as many epochs as the current model has had
+    in phase 2 (plain fine-tuning: no SP, RW or AG). Each round depends only on the number of
+    phase-2 epochs, so a resumed run re-audits exactly as an uninterrupted one.
+
+    Args:
+        make_model: ``fn(fold) -> OIANet`` with the run's frozen extractor (phase 1's head).
+        source: the train split's cached features, rows in the split table's order.
+        folds: ``(N,)`` fold per row (:func:`audit_folds`).
+        phase1: the phase-1 settings (:meth:`FitConfig.from_train_config` of ``--init``).
+        phase2: the phase-2 settings; ``epochs`` is replaced by :meth:`fit`'s argument.
+    """
+
+    def __init__(self, make_model: Callable[[int], Any], source, folds: np.ndarray,
+                 phase1: FitConfig, phase2: FitConfig):
+        self.source, self.folds = source, np.asarray(folds)
+        self.k = int(self.folds.max()) + 1
+        self.phase1, self.phase2 = phase1, phase2
+        self.make_model = make_model
+        self.start: dict[int, dict] = {}  # fold -> phase-1 fold model state (trained once)
+        self.models: dict[int, Any] = {}
+        self.trained: dict[int, np.ndarray] = {}
+        self.seconds = 0.0
+
+    def fit(self, phase2_epochs: int) -> None:
+        """Fold models with the phase-1 recipe + ``phase2_epochs`` phase-2 epochs, each on the
+        rows of the other folds (checked by :func:`check_out_of_fold`)."""
+        from dataclasses import replace
+
+        t0 = time.perf_counter()
+        for f in range(self.k):
+            rows = np.nonzero(self.folds != f)[0]
+            if f not in self.start:
+                res = fit_on_features(self.make_model(f), self.source, rows, self.phase1)
+                self.start[f] = {k: v.detach().clone() for k, v in res.model.state_dict().items()}
+                self.trained[f] = res.trained_rows
+            m = self.make_model(f)
+            m.load_state_dict(self.start[f])
+            if phase2_epochs > 0:
+                res = fit_on_features(m, self.source, rows,
+                                      replace(self.phase2, epochs=int(phase2_epochs)))
+                self.trained[f] = np.union1d(self.trained[f], res.trained_rows)
+            self.models[f] = m.eval()
+        check_out_of_fold(self.folds, self.trained)
+        self.seconds = time.perf_counter() - t0
+
+    def scores(self, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+        """``(alpha, beta)`` ``(N, 25)``: row i from the model of ``folds[i]``."""
+        n = len(self.folds)
+        alpha, beta = np.full((n, 25), np.nan), np.full((n, 25), np.nan)
+        for f, m in self.models.items():
+            held = np.nonzero(self.folds == f)[0]
+            alpha[held], beta[held] = evidence_of(m, self.source, held, device=device)
+        return alpha, beta

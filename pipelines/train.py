@@ -23,7 +23,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -269,13 +269,81 @@ def _repair_after_resume(out: Path, last: dict, rows: list[dict]) -> None:
             best_from_last(last, best)
 
 
+def _fold_refit(cfg: TrainConfig, init_ckpt: dict, model, mcfg, train_d, base_src):
+    """The fold models of ``--audit-every`` (``pipelines.crossfit.FoldRefit``) when its train
+    scores are out of fold (``audit_scores``, docs/MODEL.md), else None.
+
+    Raises:
+        ConfigError: ``out_of_fold`` asked but the ``--reweight`` table's audit was in-sample
+            (or there is none), or the backbone is trained (fold models need cached features).
+    """
+    import torch
+
+    from pipelines import crossfit as CF
+
+    if cfg.audit_scores == "in_sample":
+        return None
+    folds = None
+    if cfg.reweight:
+        folds = CF.audit_folds(CF.audit_root_of(cfg.reweight), train_d.file_names)
+    if folds is None:
+        if cfg.audit_scores == "out_of_fold":
+            raise ConfigError("--audit-scores out-of-fold re-uses the folds of the --reweight "
+                              "table's audit, and that audit scored train in-sample (or there "
+                              "is no --reweight): audit phase 1 with `bddoia audit --folds K`")
+        _note("--audit-every: train scored in-sample by the model being trained (the "
+              "--reweight table's audit was not out of fold)")
+        return None
+    if not (model.extractor.frozen and getattr(base_src, "cached", False)):
+        raise ConfigError("--audit-every after an out-of-fold audit scores train with fold "
+                          "models on cached features, and this run trains its backbone: use "
+                          "--freeze-backbone, or --audit-scores in-sample to score train with "
+                          "the model being trained")
+    init_tc = init_ckpt["train_config"]
+    phase1 = CF.FitConfig.from_train_config(init_tc, epochs=int(init_ckpt["epoch"]) + 1,
+                                            device=cfg.device)
+    phase2 = CF.FitConfig(epochs=1, batch_size=cfg.batch_size, lr=cfg.lr,
+                          weight_decay=cfg.weight_decay, lr_step=cfg.lr_step,
+                          lr_gamma=cfg.lr_gamma, loss=cfg.loss,
+                          kl_anneal_epochs=cfg.kl_anneal_epochs, kl_scale=cfg.kl_scale,
+                          kl_offset=int(init_ckpt["epoch"]) + 1,
+                          loss_reduction=cfg.loss_reduction, pos_weight=cfg.pos_weight,
+                          seed=cfg.seed, device=cfg.device)
+    ext_state = {k: v.detach().clone() for k, v in model.extractor.state_dict().items()}
+    fold_cfg = replace(mcfg, separate_selectors=False)  # phase 1's architecture
+    seed1 = int(init_tc.get("seed", 0))
+
+    def make(fold: int):
+        torch.manual_seed(seed1)
+        m = create_model(fold_cfg)
+        m.extractor.load_state_dict(ext_state)
+        return m.to(cfg.device)
+
+    _note(f"--audit-every: train scored out of fold ({int(folds.max()) + 1} folds of the "
+          f"--reweight table's audit), fold models on cached features")
+    return CF.FoldRefit(make, base_src, folds, phase1, phase2)
+
+
 def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_dir: Path,
-             device: str, batch_size: int) -> tuple[Path, Path]:
+             device: str, batch_size: int, fold_refit=None,
+             phase2_epochs: int = 0) -> tuple[Path, Path]:
     """Re-compute the RW and AG tables with the current model (``--audit-every``) through the
-    audit library; writes them under ``out_dir`` and returns their paths."""
+    audit library; writes them under ``out_dir`` and returns their paths.
+
+    With ``fold_refit`` the train evidence (α, β, p) that RW reads comes from the fold models
+    trained for ``phase2_epochs`` phase-2 epochs (out of fold); the AG search and the boxes
+    still use the current model, as ``bddoia audit --folds`` does. ``scoring.json`` says which.
+    """
     from pipelines.predict import Predictions, infer
 
     tr = infer(model, base_src, batch_size=batch_size, device=device)
+    scoring = {"train_scores": "in_sample", "phase2_epochs": int(phase2_epochs)}
+    if fold_refit is not None:
+        fold_refit.fit(phase2_epochs)
+        a, b = fold_refit.scores(device)
+        tr = {**tr, "alpha": a, "beta": b, "p": a / (a + b)}
+        scoring.update(train_scores="out_of_fold", folds=int(fold_refit.k),
+                       fold_seconds=round(fold_refit.seconds, 3))
     pred_t = Predictions.from_outputs(train_d, props_t, tr, mcfg)
     rules = A.AuditRules()
     scorer = A.ModelVariantScorer(
@@ -287,6 +355,7 @@ def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_d
     write_parquet(rw, tables.reweighting)
     write_parquet(ag, tables.augmentation_candidates)
     write_parquet(out_dir / "thresholds.parquet", tables.thresholds)
+    write_json_atomic(out_dir / "scoring.json", scoring)
     model.train()
     return rw, ag
 
@@ -461,6 +530,8 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
     if cfg.audit_every:
         base_items = ImageItems(store_t, props_t, base_entries(train_d), label_map=label_map)
         (base_src,) = build_sources([(base_items, "train features")])
+    fold_refit = (_fold_refit(cfg, init_ckpt, model, mcfg, train_d, base_src)
+                  if cfg.audit_every and dist.main else None)
 
     from model.evidential import positive_weight
 
@@ -578,7 +649,7 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
             adir = out / "audit" / f"epoch{epoch:03d}"
             if dist.main:
                 _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, adir,
-                         device, cfg.eval_batch_size)
+                         device, cfg.eval_batch_size, fold_refit, epoch + 1)
             _barrier(dist)
             tables = (str(adir / "reweighting.parquet"),
                       str(adir / "augmentation_candidates.parquet"))

@@ -30,6 +30,7 @@ ARCH_FIELDS: dict[str, str] = {
     "dropout": "dropout", "freeze_backbone": "freeze_backbone", "grid": "grid",
 }
 MONITORS = ("val_loss", "val_auc")
+AUDIT_SCORES = ("auto", "in_sample", "out_of_fold")
 _DERIVED_KEYS = ("proposals_resolved", "boxes_resolved")
 
 
@@ -84,6 +85,10 @@ class TrainConfig:
     augment_table: str | None = None  # phase-2 AG table (split, file_name, transform, params)
     init: str | None = None  # checkpoint to start from (phase 2: the best phase-1 weights)
     audit_every: int = 0  # phase 2: re-compute the RW and AG tables every N epochs (0 = never)
+    # how --audit-every scores train: out_of_fold (fold models, crossfit.FoldRefit, with the
+    # folds of the --reweight table's audit), in_sample (the model being trained), or auto:
+    # out_of_fold when that audit was (bddoia audit --folds), else in_sample
+    audit_scores: str = "auto"
     proposals: str = "auto"  # auto | table | detector | grid
     boxes: str | None = None  # boxes Parquet (e.g. synth's boxes.parquet)
     detector_weights: str | None = None  # local torchvision state_dict (oia-r50)
@@ -167,6 +172,9 @@ class TrainConfig:
         for k in ("epochs", "batch_size", "patience", "lr_step", "eval_batch_size"):
             if int(getattr(self, k)) < 1:
                 raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.audit_scores not in AUDIT_SCORES:
+            raise ConfigError(f"audit_scores {self.audit_scores!r} unknown; choose one of "
+                              f"{AUDIT_SCORES}")
         if self.audit_every < 0:
             raise ConfigError(f"audit_every must be >= 0, got {self.audit_every}")
         if self.audit_every and (self.phase != 2 or not get_head(self.head).evidential):

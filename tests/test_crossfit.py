@@ -247,3 +247,51 @@ def test_audit_folds_refuses_bad_values(tmp_path):
     r = CliRunner().invoke(cli, ["audit", "--checkpoint", run.best_checkpoint, str(splits),
                                  "--out", str(tmp_path / "a"), "--folds", "1"])
     assert r.exit_code == 1 and "Error: --folds 1: cross-fitting needs at least 2 folds" in r.output
+
+
+def test_fold_refit_is_out_of_fold_deterministic_and_starts_as_the_audits_folds():
+    src = _Source(24)
+    names = [f"img{i:02d}.png" for i in range(24)]
+    folds = CF.assign_folds(names, 3, seed=0)
+    p1 = CF.FitConfig(epochs=2, batch_size=5, seed=0)
+    p2 = CF.FitConfig(epochs=1, batch_size=5, lr=5e-4, seed=0, kl_offset=2)
+    ref = CF.FoldRefit(_make_model, src, folds, p1, p2)
+    ref.fit(0)  # no phase-2 epoch yet: exactly the audit's fold models
+    a0, b0 = ref.scores()
+    cf = CF.crossfit_features(_make_model, src, folds, p1, file_names=names)
+    assert np.array_equal(a0, cf.alpha) and np.array_equal(b0, cf.beta)
+    ref.fit(2)
+    a2, b2 = ref.scores()
+    assert np.isfinite(a2).all() and not np.array_equal(a2, a0)
+    for f in range(3):  # never trained on the fold it scores
+        assert set(ref.trained[f].tolist()) == set(np.nonzero(folds != f)[0].tolist())
+    # a round depends only on the number of phase-2 epochs (so resume re-audits identically)
+    fresh = CF.FoldRefit(_make_model, src, folds, p1, p2)
+    fresh.fit(2)
+    assert np.array_equal(fresh.scores()[0], a2) and np.array_equal(fresh.scores()[1], b2)
+    # a leak is caught
+    ref.trained[0] = np.arange(24)
+    with pytest.raises(RuntimeError, match="fold 0 model trained on"):
+        CF.check_out_of_fold(folds, ref.trained)
+
+
+def test_audit_folds_reads_the_audits_fold_column(tmp_path):
+    import pandas as pd
+
+    from bddoia_tools.errors import ConfigError
+
+    d = tmp_path / "audit" / "label_scores"
+    d.mkdir(parents=True)
+    rows = [{"split": "train", "file_name": f"a{i}.png", "fold": i % 2} for i in range(4)]
+    rows += [{"split": "val", "file_name": "v.png", "fold": None}]
+    pd.DataFrame(rows).astype({"fold": "Int16"}).to_parquet(d / "part-0-of-1.parquet")
+    assert CF.audit_root_of(tmp_path / "audit" / "reweighting" / "part-0-of-1.parquet") == \
+        tmp_path / "audit"
+    f = CF.audit_folds(tmp_path / "audit", ["a3.png", "a0.png", "a1.png"])
+    assert f.tolist() == [1, 0, 1] and f.dtype == np.int16
+    with pytest.raises(ConfigError, match="no fold for 1 train image"):
+        CF.audit_folds(tmp_path / "audit", ["a0.png", "zz.png"])
+    pd.DataFrame([{"split": "train", "file_name": "a0.png", "fold": None}]).astype(
+        {"fold": "Int16"}).to_parquet(d / "part-0-of-1.parquet")
+    assert CF.audit_folds(tmp_path / "audit", ["a0.png"]) is None  # in-sample audit
+    assert CF.audit_folds(tmp_path / "nothing", ["a0.png"]) is None

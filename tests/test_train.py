@@ -442,3 +442,43 @@ def test_sp_copies_perturbed_deterministically_and_spread_measured():
     # relative perturbation 0.05 per tensor: copies ~0.05 * sqrt(2) apart relative to the norm
     assert 0.03 < selector_spread(a) < 0.12
     assert selector_spread(spread_copies(state, 4, 0.05, seed=2)) != selector_spread(a)
+
+
+def test_audit_every_scores_train_out_of_fold_after_an_out_of_fold_audit(toy, tmp_path):
+    from pipelines import audit as A
+    from pipelines.train import TrainConfig, train
+
+    p1 = train(_cfg(toy, tmp_path / "p1", epochs=2, lr=3e-3, freeze_backbone=True))
+    cache = tmp_path / "cache"
+
+    def audit(out: Path, folds: int) -> Path:
+        A.run_audit(A.AuditConfig(checkpoint=Path(p1.best_checkpoint), splits_dir=toy, out=out,
+                                  splits=("train", "val"), augment=False, cache_dir=cache,
+                                  folds=folds, force=True))
+        return out / "reweighting"
+
+    oof_rw, ins_rw = audit(tmp_path / "a_oof", 3), audit(tmp_path / "a_ins", 0)
+
+    def phase2(name: str, rw: Path, **kw):
+        return TrainConfig(splits_dir=str(toy), out=str(tmp_path / name), phase=2,
+                           init=p1.best_checkpoint, reweight=str(rw), audit_every=1, epochs=2,
+                           batch_size=8, cache_dir=str(cache), torch_threads=1, lr=5e-4, **kw)
+
+    train(phase2("oof", oof_rw))
+    sc = json.loads((tmp_path / "oof" / "audit" / "epoch000" / "scoring.json").read_text())
+    assert sc["train_scores"] == "out_of_fold" and sc["folds"] == 3 and sc["phase2_epochs"] == 1
+    train(phase2("ins", oof_rw, audit_scores="in_sample"))
+    sc2 = json.loads((tmp_path / "ins" / "audit" / "epoch000" / "scoring.json").read_text())
+    assert sc2 == {"train_scores": "in_sample", "phase2_epochs": 1}
+    rw_oof = pd.read_parquet(tmp_path / "oof" / "audit" / "epoch000" / "reweighting.parquet")
+    rw_ins = pd.read_parquet(tmp_path / "ins" / "audit" / "epoch000" / "reweighting.parquet")
+    assert len(rw_oof) == len(rw_ins) == 64
+    assert rw_oof["evidence"].tolist() != rw_ins["evidence"].tolist()  # other scores
+    # auto after an in-sample audit: in-sample; out_of_fold then cannot be had
+    train(phase2("auto_ins", ins_rw))
+    sc3 = json.loads((tmp_path / "auto_ins" / "audit" / "epoch000" / "scoring.json").read_text())
+    assert sc3["train_scores"] == "in_sample"
+    with pytest.raises(ConfigError, match="audit phase 1 with `bddoia audit --folds K`"):
+        train(phase2("bad", ins_rw, audit_scores="out_of_fold"))
+    with pytest.raises(ConfigError, match="audit_scores 'x' unknown"):
+        phase2("bad2", ins_rw, audit_scores="x").resolved({"head": "edl"})

@@ -63,6 +63,12 @@ from model.registry import list_models
 @click.option("--audit-every", type=click.IntRange(min=0), default=None,
               help="Phase 2: re-compute the RW and AG tables with the current model every N "
                    "epochs (through the audit library); 0 = never.")
+@click.option("--audit-scores", type=click.Choice(["auto", "in_sample", "out_of_fold"]),
+              default=None,
+              help="--audit-every: score train with fold models (out_of_fold; the folds of the "
+                   "--reweight table's `bddoia audit --folds` run, frozen backbone) or with the "
+                   "model being trained (in_sample); auto (default): out_of_fold when that audit "
+                   "was.")
 @click.option("--separate-selectors/--shared-selector", "separate_selectors", default=None,
               help="SP: one object selector per action.")
 @click.option("--top-k", type=click.IntRange(min=1), default=None, help="Objects kept (10).")
