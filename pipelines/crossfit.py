@@ -161,6 +161,7 @@ class FitConfig:
     # audited model trained on less data, so it optimises the same loss
     loss_reduction: str = "group_mean"
     pos_weight: bool = True
+    action_pos_weight: tuple[float, ...] = (1.0, 1.0, 2.0, 2.0)
     seed: int = 0
     device: str = "cpu"
 
@@ -177,6 +178,8 @@ class FitConfig:
                    # runs saved before these options existed trained the paper's summed form
                    loss_reduction=str(tc.get("loss_reduction", "sum")),
                    pos_weight=bool(tc.get("pos_weight", False)),
+                   action_pos_weight=tuple(float(v) for v in
+                                           tc.get("action_pos_weight", (1.0, 1.0, 2.0, 2.0))),
                    seed=int(tc.get("seed", 0)), device=device)
 
 
@@ -221,7 +224,8 @@ def fit_on_features(model, source, rows: np.ndarray, cfg: FitConfig, *,
     seen = np.zeros(0, np.int64)
     rec_a: list[np.ndarray] = []
     rec_b: list[np.ndarray] = []
-    pos_weight = (positive_weight() if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64))
+    pos_weight = (positive_weight(action_pos_weight=tuple(cfg.action_pos_weight))
+                  if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64))
     for epoch in range(cfg.epochs):
         te = time.perf_counter()
         model.train()

@@ -243,8 +243,13 @@ _RESUME_FREE = {"resume", "force", "epochs", "patience", "threads", "torch_threa
                 "eval_batch_size", "image_cache"}
 
 
+#: Options added after runs were saved, with the value those runs trained with.
+_ADDED_LATER = {"kl_scale": 1.0, "audit_scores": "auto", "action_pos_weight": [1.0, 1.0, 2.0, 2.0]}
+
+
 def _check_resume(saved: dict, cfg: TrainConfig, path: Path) -> None:
     mine = cfg.to_dict()
+    saved = {**_ADDED_LATER, **saved}
     diff = [f"{k}: {saved.get(k)!r} vs {mine.get(k)!r}" for k in sorted(mine)
             if k not in _RESUME_FREE and saved.get(k) != mine.get(k)]
     if diff:
@@ -308,6 +313,7 @@ def _fold_refit(cfg: TrainConfig, init_ckpt: dict, model, mcfg, train_d, base_sr
                           kl_anneal_epochs=cfg.kl_anneal_epochs, kl_scale=cfg.kl_scale,
                           kl_offset=int(init_ckpt["epoch"]) + 1,
                           loss_reduction=cfg.loss_reduction, pos_weight=cfg.pos_weight,
+                          action_pos_weight=tuple(cfg.action_pos_weight),
                           seed=cfg.seed, device=cfg.device)
     ext_state = {k: v.detach().clone() for k, v in model.extractor.state_dict().items()}
     fold_cfg = replace(mcfg, separate_selectors=False)  # phase 1's architecture
@@ -536,7 +542,8 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
     from model.evidential import positive_weight
 
     # (25,) weight of a positive example per label, the same for both heads (docs/MODEL.md)
-    pos_weight = positive_weight() if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64)
+    pos_weight = (positive_weight(action_pos_weight=tuple(cfg.action_pos_weight))
+                  if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64))
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)

@@ -64,6 +64,8 @@ class TrainConfig:
     # positive examples of the actions weigh [1, 1, 2, 2] (OIA's BCE pos_weight: left/right are
     # rare), explanations 1; False: all 1 (with loss_reduction=sum, the paper's EDL form)
     pos_weight: bool = True
+    # the positive weight of each action (F, S, L, R) when pos_weight is on; explanations 1
+    action_pos_weight: tuple[float, ...] = (1.0, 1.0, 2.0, 2.0)
     # SP: each per-action selector/head copy starts at phase 1 + sp_perturb * std * N(0, 1) per
     # tensor (seeded by the run's seed), so the copies can diverge; 0 = exact copies
     sp_perturb: float = 0.05
@@ -119,6 +121,8 @@ class TrainConfig:
         for k in ("image_size", "grid"):
             if d.get(k) is not None:
                 d[k] = _pair(d[k], k, source)
+        if isinstance(d.get("action_pos_weight"), list):
+            d["action_pos_weight"] = tuple(float(v) for v in d["action_pos_weight"])
         try:
             return cls(**d)
         except TypeError as exc:
@@ -163,6 +167,9 @@ class TrainConfig:
         if self.loss_reduction not in REDUCTIONS:
             raise ConfigError(f"loss_reduction {self.loss_reduction!r} unknown; choose one of "
                               f"{REDUCTIONS}")
+        apw = tuple(self.action_pos_weight)
+        if len(apw) != 4 or not all(float(v) > 0 for v in apw):
+            raise ConfigError(f"action_pos_weight needs 4 values > 0 (F, S, L, R), got {apw}")
         if not self.kl_scale >= 0:
             raise ConfigError(f"kl_scale must be >= 0, got {self.kl_scale}")
         if not self.sp_perturb >= 0:
@@ -188,6 +195,7 @@ class TrainConfig:
         for k in ("image_size", "grid"):
             if d[k] is not None:
                 d[k] = list(d[k])
+        d["action_pos_weight"] = [float(v) for v in self.action_pos_weight]
         return d
 
 

@@ -137,6 +137,10 @@ def test_fit_config_from_train_config():
           "loss": "log", "kl_anneal_epochs": 4, "seed": 9}
     c = CF.FitConfig.from_train_config(tc, epochs=12)
     assert (c.epochs, c.batch_size, c.lr, c.lr_step, c.loss, c.seed) == (12, 16, 0.003, 7, "log", 9)
+    assert (c.kl_scale, c.action_pos_weight) == (1.0, (1.0, 1.0, 2.0, 2.0))  # saved before them
+    c2 = CF.FitConfig.from_train_config({**tc, "kl_scale": 0.5,
+                                         "action_pos_weight": [1, 1, 4, 4]}, epochs=1)
+    assert (c2.kl_scale, c2.action_pos_weight) == (0.5, (1.0, 1.0, 4.0, 4.0))
 
 
 # ----------------------------------------------------------------------------- bddoia audit --folds

@@ -482,3 +482,23 @@ def test_audit_every_scores_train_out_of_fold_after_an_out_of_fold_audit(toy, tm
         train(phase2("bad", ins_rw, audit_scores="out_of_fold"))
     with pytest.raises(ConfigError, match="audit_scores 'x' unknown"):
         phase2("bad2", ins_rw, audit_scores="x").resolved({"head": "edl"})
+
+
+def test_action_pos_weight_and_kl_scale_options():
+    from pipelines.train import TrainConfig, _check_resume
+
+    c = TrainConfig.from_mapping({"splits_dir": "s", "out": "o", "action_pos_weight": [1, 1, 4, 4],
+                                  "kl_scale": 0.5})
+    assert c.action_pos_weight == (1.0, 1.0, 4.0, 4.0)
+    assert c.to_dict()["action_pos_weight"] == [1.0, 1.0, 4.0, 4.0]
+    with pytest.raises(ConfigError, match="action_pos_weight needs 4 values > 0"):
+        TrainConfig("s", "o", action_pos_weight=(1.0, 2.0)).resolved()
+    with pytest.raises(ConfigError, match="kl_scale must be >= 0"):
+        TrainConfig("s", "o", kl_scale=-1.0).resolved()
+    # a run saved before these options existed resumes with their defaults, not with a diff
+    old = {k: v for k, v in TrainConfig("s", "o").to_dict().items()
+           if k not in ("kl_scale", "audit_scores", "action_pos_weight")}
+    _check_resume(old, TrainConfig("s", "o"), Path("last.pt"))
+    with pytest.raises(CheckpointError, match="action_pos_weight"):
+        _check_resume(old, TrainConfig("s", "o", action_pos_weight=(1.0, 1.0, 4.0, 4.0)),
+                      Path("last.pt"))

@@ -12,6 +12,18 @@ from model.options import EDL_LOSSES, EVIDENCE_FUNCTIONS, REDUCTIONS
 from model.registry import list_models
 
 
+def _four_floats(v: str | None) -> tuple[float, ...] | None:
+    if v is None:
+        return None
+    try:
+        out = tuple(float(x) for x in v.split(","))
+    except ValueError:
+        out = ()
+    if len(out) != 4 or not all(x > 0 for x in out):
+        raise click.BadParameter(f"{v!r}: give 4 numbers > 0 as F,S,L,R, e.g. 1,1,2,2")
+    return out
+
+
 @click.command()
 @click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
@@ -30,6 +42,9 @@ from model.registry import list_models
 @click.option("--pos-weight/--no-pos-weight", "pos_weight", default=None,
               help="Weigh positive actions [1, 1, 2, 2] (OIA's pos_weight) in both heads "
                    "(default on).")
+@click.option("--action-pos-weight", callback=lambda ctx, param, v: _four_floats(v),
+              default=None, metavar="F,S,L,R",
+              help="With --pos-weight: the positive weight of each action (default 1,1,2,2).")
 @click.option("--kl-scale", type=click.FloatRange(min=0), default=None,
               help="EDL: weight of the annealed KL term once fully on (default 1; "
                    "docs/MODEL.md, Heads and losses).")

@@ -1,0 +1,191 @@
+"""EDL vs BCE head on the same data, steps, seeds and start: per-label action F1 (issue 13).
+
+    python benchmarks/bench_heads.py --work /tmp/bench_heads            # frozen CNN, cached features
+    python benchmarks/bench_heads.py --work /tmp/bench_heads --trainable # the tiny CNN trained too
+
+Makes clean synthetic data (``synth --n N --size 160x90 --no-defects``; kept when WORK has it),
+then trains every ``--variants`` entry with every seed through ``pipelines.train.train``: same
+splits, epochs, lr schedule, batch size and batch order (the order depends only on seed and
+epoch), and the same initial weights of everything but the head's last layer (``torch.manual_seed``
+before the model is built; the EDL head has two outputs per label, BCE one). The best epoch is
+each head's ``--early-stop auto`` (val AUC for EDL, val loss for BCE) unless ``--monitor`` says
+otherwise. Per label, a threshold is chosen on **val** (the one of a grid that maximises that
+label's val F1; ``--thresholds 0.5`` keeps p > 0.5); test is scored once with it.
+
+Printed: test F1 of the actions F, S, L, R, action F1all, explanation F1all as mean ± sd over
+seeds, and each variant minus the first (the reference, ``bce``), paired by seed (mean ± sd of
+the per-seed differences, and the min over seeds). Everything is also written to
+``WORK/bench_heads.json`` / ``.parquet``. Numbers are from one run; nothing is tuned on test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_phase2 import prepare  # the same data recipe as the phase-2 benchmark
+
+#: Named head/objective settings (TrainConfig fields). ``edl`` is the EDL default.
+VARIANTS: dict[str, dict] = {
+    "bce": {"head": "bce"},
+    "edl": {"head": "edl"},
+    "edl_exp": {"head": "edl", "evidence": "exp"},
+    "edl_log": {"head": "edl", "loss": "log"},
+    "edl_nokl": {"head": "edl", "kl_scale": 0.0},
+    "edl_kl01": {"head": "edl", "kl_scale": 0.1},
+    "edl_exp_kl01": {"head": "edl", "evidence": "exp", "kl_scale": 0.1},
+    "edl_kl3": {"head": "edl", "kl_scale": 3.0},
+    "edl_anneal2": {"head": "edl", "kl_anneal_epochs": 2},
+    "edl_mse": {"head": "edl", "loss": "mse"},
+    "edl_exp_log": {"head": "edl", "evidence": "exp", "loss": "log"},
+    "edl_pw4": {"head": "edl", "action_pos_weight": (1.0, 1.0, 4.0, 4.0)},
+    "edl_pw8": {"head": "edl", "action_pos_weight": (1.0, 1.0, 8.0, 8.0)},
+    "edl_paper": {"head": "edl", "loss_reduction": "sum", "pos_weight": False},
+}
+#: Threshold grid searched per label on val.
+GRID = np.round(np.arange(0.05, 0.951, 0.025), 3)
+ACTIONS = ("F", "S", "L", "R")
+METRICS = ("F1_F", "F1_S", "F1_L", "F1_R", "action_F1all", "reason_F1all")
+
+
+def f1_per_label(y: np.ndarray, yhat: np.ndarray) -> np.ndarray:
+    """``(L,)`` F1 of each column, 0 where a column has no positive in ``y`` nor ``yhat``."""
+    y, yhat = y.astype(bool), yhat.astype(bool)
+    tp = (y & yhat).sum(0)
+    den = y.sum(0) + yhat.sum(0)
+    return np.where(den > 0, 2.0 * tp / np.maximum(den, 1), 0.0)
+
+
+def f1_samples(y: np.ndarray, yhat: np.ndarray) -> float:
+    """Mean per-image F1 (sklearn's ``average="samples"``, ``zero_division=0``): F1all."""
+    y, yhat = y.astype(bool), yhat.astype(bool)
+    tp = (y & yhat).sum(1)
+    den = y.sum(1) + yhat.sum(1)
+    return float(np.where(den > 0, 2.0 * tp / np.maximum(den, 1), 0.0).mean())
+
+
+def choose_thresholds(y: np.ndarray, p: np.ndarray, grid: np.ndarray = GRID) -> np.ndarray:
+    """``(L,)`` per-label threshold of ``grid`` with the best val F1 (ties: closest to 0.5)."""
+    order = np.argsort(np.abs(grid - 0.5), kind="stable")
+    g = grid[order]
+    f1 = np.stack([f1_per_label(y, p > t) for t in g])  # (G, L)
+    return g[np.argmax(f1, axis=0)]
+
+
+def scores(y: np.ndarray, p: np.ndarray, thr: np.ndarray) -> dict[str, float]:
+    yhat = p > thr
+    f1 = f1_per_label(y, yhat)
+    out = {f"F1_{a}": float(f1[i]) for i, a in enumerate(ACTIONS)}
+    out["action_F1all"] = f1_samples(y[:, :4], yhat[:, :4])
+    out["reason_F1all"] = f1_samples(y[:, 4:], yhat[:, 4:])
+    return out
+
+
+def run_one(name: str, kw: dict, seed: int, splits: Path, work: Path, a) -> dict:
+    from pipelines.predict import predict
+    from pipelines.train import TrainConfig, train
+
+    out = work / "runs" / f"{name}_s{seed}"
+    cfg = dict(splits_dir=str(splits), out=str(out), model="tiny", image_size=(160, 96),
+                      hidden=a.hidden, freeze_backbone=not a.trainable,
+                      boxes=str(splits.parent.parent / "synth" / "boxes.parquet"),
+                      epochs=a.epochs, lr=a.lr, lr_step=max(1, (2 * a.epochs) // 3),
+                      patience=a.epochs, batch_size=16, torch_threads=1, seed=seed,
+                      cache_dir=str(work / "cache"), force=True,
+                      **({"early_stop": a.monitor} if a.monitor != "auto" else {}), **kw)
+    done = out / "bench_row.json"
+    key = {k: str(v) for k, v in cfg.items()}
+    saved = json.loads(done.read_text()) if a.reuse and done.is_file() else None
+    if saved is not None and saved.get("config") == key and "best_checkpoint" in saved:
+        best, best_epoch, secs = saved["best_checkpoint"], saved["best_epoch"], saved["seconds"]
+    else:
+        t0 = time.perf_counter()
+        s = train(TrainConfig(**cfg))
+        best, best_epoch, secs = s.best_checkpoint, s.best_epoch, time.perf_counter() - t0
+        done.write_text(json.dumps({"config": key, "best_checkpoint": best,
+                                    "best_epoch": best_epoch, "seconds": secs}))
+    pv = predict(best, splits, "val", cache_dir=work / "cache")
+    pt = predict(best, splits, "test", cache_dir=work / "cache")
+    thr = (np.full(pv.y.shape[1], 0.5) if a.thresholds == "0.5"
+           else choose_thresholds(pv.y, pv.p))
+    half = np.full(thr.shape, 0.5)
+    return {"variant": name, "seed": seed, "best_epoch": best_epoch, "seconds": secs,
+            **scores(pt.y, pt.p, thr),
+            **{f"thr_{c}": float(thr[i]) for i, c in enumerate(ACTIONS)},
+            **{f"p05_{k}": v for k, v in scores(pt.y, pt.p, half).items()},
+            # val at p > 0.5 (what a variant is chosen by; the val-threshold F1 is optimistic)
+            **{f"val_p05_{k}": v for k, v in scores(pv.y, pv.p, half).items()}}
+
+
+def summary_text(df: pd.DataFrame, ref: str, prefix: str = "") -> str:
+    """Mean ± sd per variant of the ``prefix``-ed :data:`METRICS`, then each minus ``ref``."""
+    df = df[["variant", "seed", *(prefix + m for m in METRICS)]].rename(
+        columns={prefix + m: m for m in METRICS})
+    lines = [f"{'variant':14s}" + "".join(f"{m:>16s}" for m in METRICS)]
+    for v, g in df.groupby("variant", sort=False):
+        cells = [f"{g[m].mean():.3f} ± {g[m].std(ddof=1):.3f}" for m in METRICS]
+        lines.append(f"{v:14s}" + "".join(f"{c:>16s}" for c in cells))
+    lines += ["", f"variant − {ref}, paired by seed: mean ± sd [min over seeds]"]
+    r = df[df["variant"] == ref].set_index("seed")
+    for v, g in df.groupby("variant", sort=False):
+        if v == ref:
+            continue
+        d = g.set_index("seed")[list(METRICS)] - r[list(METRICS)]
+        cells = [f"{d[m].mean():+.3f}±{d[m].std(ddof=1):.3f} [{d[m].min():+.3f}]"
+                 for m in METRICS]
+        lines.append(f"{v:14s}" + "".join(f"{c:>24s}" for c in cells))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-heads"))
+    ap.add_argument("--n", type=int, default=1500)
+    ap.add_argument("--size", default="160x90")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--variants", default="bce,edl", help=f"from {list(VARIANTS)}; first = ref")
+    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--hidden", type=int, default=128)
+    ap.add_argument("--trainable", action="store_true", help="train the tiny CNN too")
+    ap.add_argument("--monitor", default="auto", choices=("auto", "val_auc", "val_loss"))
+    ap.add_argument("--thresholds", default="val", choices=("val", "0.5"))
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep the runs of WORK made with the same settings (add variants later)")
+    a = ap.parse_args()
+    names = a.variants.split(",")
+    bad = [n for n in names if n not in VARIANTS]
+    if bad:
+        ap.error(f"unknown variants {bad}; choose from {list(VARIANTS)}")
+    splits = prepare(a.work, "clean", a.n, a.size, 0)
+    t_all = time.perf_counter()
+    rows = []
+    for seed in range(a.seeds):
+        for n in names:
+            r = run_one(n, VARIANTS[n], seed, splits, a.work / "clean", a)
+            rows.append(r)
+            print(f"  seed {seed} {n:12s} L {r['F1_L']:.3f} R {r['F1_R']:.3f} action F1all "
+                  f"{r['action_F1all']:.3f} ({r['seconds']:.0f} s)", file=sys.stderr, flush=True)
+    df = pd.DataFrame(rows)
+    text = "\n\n".join(f"{title}\n{summary_text(df, names[0], pre)}" for title, pre in (
+        ("test, per-label thresholds chosen on val:", ""), ("test, p > 0.5:", "p05_"),
+        ("val, p > 0.5 (what settings are chosen by):", "val_p05_")))
+    how = "trainable tiny CNN" if a.trainable else "frozen tiny CNN, cached features"
+    head = (f"synth --n {a.n} --size {a.size} --no-defects; {how}; {a.epochs} epochs lr {a.lr:g} "
+            f"x0.1 at {max(1, (2 * a.epochs) // 3)}; batch 16; {a.seeds} seeds; best epoch by "
+            f"{a.monitor}; thresholds {a.thresholds}; test; {time.perf_counter() - t_all:.0f} s")
+    print(head + "\n" + text)
+    df.to_parquet(a.work / "bench_heads.parquet", index=False)
+    (a.work / "bench_heads.json").write_text(json.dumps({"setup": head, "table": text,
+                                                         "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
