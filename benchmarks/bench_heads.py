@@ -47,6 +47,8 @@ VARIANTS: dict[str, dict] = {
     "edl_exp_log": {"head": "edl", "evidence": "exp", "loss": "log"},
     "edl_pw4": {"head": "edl", "action_pos_weight": (1.0, 1.0, 4.0, 4.0)},
     "edl_pw8": {"head": "edl", "action_pos_weight": (1.0, 1.0, 8.0, 8.0)},
+    "edl_lr1": {"head": "edl", "lr": 1e-3},
+    "edl_lr4": {"head": "edl", "lr": 4e-3},
     "edl_paper": {"head": "edl", "loss_reduction": "sum", "pos_weight": False},
 }
 #: Threshold grid searched per label on val.
@@ -99,7 +101,8 @@ def run_one(name: str, kw: dict, seed: int, splits: Path, work: Path, a) -> dict
                       epochs=a.epochs, lr=a.lr, lr_step=max(1, (2 * a.epochs) // 3),
                       patience=a.epochs, batch_size=16, torch_threads=1, seed=seed,
                       cache_dir=str(work / "cache"), force=True,
-                      **({"early_stop": a.monitor} if a.monitor != "auto" else {}), **kw)
+                      **({"early_stop": a.monitor} if a.monitor != "auto" else {}))
+    cfg.update(kw)  # a variant may set any TrainConfig field, lr included
     done = out / "bench_row.json"
     key = {k: str(v) for k, v in cfg.items()}
     saved = json.loads(done.read_text()) if a.reuse and done.is_file() else None

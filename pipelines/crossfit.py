@@ -23,7 +23,7 @@ import hashlib
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -554,8 +554,6 @@ class FoldRefit:
     def fit(self, phase2_epochs: int) -> None:
         """Fold models with the phase-1 recipe + ``phase2_epochs`` phase-2 epochs, each on the
         rows of the other folds (checked by :func:`check_out_of_fold`)."""
-        from dataclasses import replace
-
         t0 = time.perf_counter()
         for f in range(self.k):
             rows = np.nonzero(self.folds != f)[0]

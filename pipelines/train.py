@@ -345,7 +345,10 @@ def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_d
     tr = infer(model, base_src, batch_size=batch_size, device=device)
     scoring = {"train_scores": "in_sample", "phase2_epochs": int(phase2_epochs)}
     if fold_refit is not None:
-        fold_refit.fit(phase2_epochs)
+        import torch
+
+        with torch.random.fork_rng():  # the fold models' seeds leave the run's RNG stream alone
+            fold_refit.fit(phase2_epochs)
         a, b = fold_refit.scores(device)
         tr = {**tr, "alpha": a, "beta": b, "p": a / (a + b)}
         scoring.update(train_scores="out_of_fold", folds=int(fold_refit.k),

@@ -16,6 +16,7 @@ from pipelines.audit.schema import (
     RULE_WRONG,
     STR,
 )
+from pipelines.noise_scores import mislabel_label_scores
 
 
 def normalise_weights(raw: np.ndarray, lo: float, hi: float, iters: int = 100) -> np.ndarray:
@@ -46,8 +47,6 @@ def confident_contradiction(y: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
     docs/MODEL.md's measurement), so RW would down-weight nearly everything. RW needs the
     confident, in-scope part of it.
     """
-    from pipelines.noise_scores import mislabel_label_scores
-
     m = mislabel_label_scores(np.asarray(y), np.asarray(alpha), np.asarray(beta),
                               dyn_confidence, dynamics_weight)
     in_scope = np.zeros(m.shape[-1], dtype=bool)
