@@ -22,7 +22,7 @@ import contextlib
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -269,8 +269,13 @@ _RESUME_FREE = {"resume", "force", "epochs", "patience", "threads", "torch_threa
                 "eval_batch_size", "image_cache"}
 
 
+#: Options added after runs were saved, with the value those runs trained with.
+_ADDED_LATER = {"kl_scale": 1.0, "audit_scores": "auto", "action_pos_weight": [1.0, 1.0, 2.0, 2.0]}
+
+
 def _check_resume(saved: dict, cfg: TrainConfig, path: Path) -> None:
     mine = cfg.to_dict()
+    saved = {**_ADDED_LATER, **saved}
     diff = [f"{k}: {saved.get(k)!r} vs {mine.get(k)!r}" for k in sorted(mine)
             if k not in _RESUME_FREE and saved.get(k) != mine.get(k)]
     if diff:
@@ -295,13 +300,85 @@ def _repair_after_resume(out: Path, last: dict, rows: list[dict]) -> None:
             best_from_last(last, best)
 
 
+def _fold_refit(cfg: TrainConfig, init_ckpt: dict, model, mcfg, train_d, base_src):
+    """The fold models of ``--audit-every`` (``pipelines.crossfit.FoldRefit``) when its train
+    scores are out of fold (``audit_scores``, docs/MODEL.md), else None.
+
+    Raises:
+        ConfigError: ``out_of_fold`` asked but the ``--reweight`` table's audit was in-sample
+            (or there is none), or the backbone is trained (fold models need cached features).
+    """
+    import torch
+
+    from pipelines import crossfit as CF
+
+    if cfg.audit_scores == "in_sample":
+        return None
+    folds = None
+    if cfg.reweight:
+        folds = CF.audit_folds(CF.audit_root_of(cfg.reweight), train_d.file_names)
+    if folds is None:
+        if cfg.audit_scores == "out_of_fold":
+            raise ConfigError("--audit-scores out-of-fold re-uses the folds of the --reweight "
+                              "table's audit, and that audit scored train in-sample (or there "
+                              "is no --reweight): audit phase 1 with `bddoia audit --folds K`")
+        _note("--audit-every: train scored in-sample by the model being trained (the "
+              "--reweight table's audit was not out of fold)")
+        return None
+    if not (model.extractor.frozen and getattr(base_src, "cached", False)):
+        raise ConfigError("--audit-every after an out-of-fold audit scores train with fold "
+                          "models on cached features, and this run trains its backbone: use "
+                          "--freeze-backbone, or --audit-scores in-sample to score train with "
+                          "the model being trained")
+    init_tc = init_ckpt["train_config"]
+    phase1 = CF.FitConfig.from_train_config(init_tc, epochs=int(init_ckpt["epoch"]) + 1,
+                                            device=cfg.device)
+    phase2 = CF.FitConfig(epochs=1, batch_size=cfg.batch_size, lr=cfg.lr,
+                          weight_decay=cfg.weight_decay, lr_step=cfg.lr_step,
+                          lr_gamma=cfg.lr_gamma, loss=cfg.loss,
+                          kl_anneal_epochs=cfg.kl_anneal_epochs, kl_scale=cfg.kl_scale,
+                          kl_offset=int(init_ckpt["epoch"]) + 1,
+                          loss_reduction=cfg.loss_reduction, pos_weight=cfg.pos_weight,
+                          action_pos_weight=tuple(cfg.action_pos_weight),
+                          seed=cfg.seed, device=cfg.device)
+    ext_state = {k: v.detach().clone() for k, v in model.extractor.state_dict().items()}
+    fold_cfg = replace(mcfg, separate_selectors=False)  # phase 1's architecture
+    seed1 = int(init_tc.get("seed", 0))
+
+    def make(fold: int):
+        torch.manual_seed(seed1)
+        m = create_model(fold_cfg)
+        m.extractor.load_state_dict(ext_state)
+        return m.to(cfg.device)
+
+    _note(f"--audit-every: train scored out of fold ({int(folds.max()) + 1} folds of the "
+          f"--reweight table's audit), fold models on cached features")
+    return CF.FoldRefit(make, base_src, folds, phase1, phase2)
+
+
 def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_dir: Path,
-             device: str, batch_size: int) -> tuple[Path, Path]:
+             device: str, batch_size: int, fold_refit=None,
+             phase2_epochs: int = 0) -> tuple[Path, Path]:
     """Re-compute the RW and AG tables with the current model (``--audit-every``) through the
-    audit library; writes them under ``out_dir`` and returns their paths."""
+    audit library; writes them under ``out_dir`` and returns their paths.
+
+    With ``fold_refit`` the train evidence (α, β, p) that RW reads comes from the fold models
+    trained for ``phase2_epochs`` phase-2 epochs (out of fold); the AG search and the boxes
+    still use the current model, as ``bddoia audit --folds`` does. ``scoring.json`` says which.
+    """
     from pipelines.predict import Predictions, infer
 
     tr = infer(model, base_src, batch_size=batch_size, device=device)
+    scoring = {"train_scores": "in_sample", "phase2_epochs": int(phase2_epochs)}
+    if fold_refit is not None:
+        import torch
+
+        with torch.random.fork_rng():  # the fold models' seeds leave the run's RNG stream alone
+            fold_refit.fit(phase2_epochs)
+        a, b = fold_refit.scores(device)
+        tr = {**tr, "alpha": a, "beta": b, "p": a / (a + b)}
+        scoring.update(train_scores="out_of_fold", folds=int(fold_refit.k),
+                       fold_seconds=round(fold_refit.seconds, 3))
     pred_t = Predictions.from_outputs(train_d, props_t, tr, mcfg)
     rules = A.AuditRules()
     scorer = A.ModelVariantScorer(
@@ -313,6 +390,7 @@ def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_d
     write_parquet(rw, tables.reweighting)
     write_parquet(ag, tables.augmentation_candidates)
     write_parquet(out_dir / "thresholds.parquet", tables.thresholds)
+    write_json_atomic(out_dir / "scoring.json", scoring)
     model.train()
     return rw, ag
 
@@ -487,11 +565,14 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
     if cfg.audit_every:
         base_items = ImageItems(store_t, props_t, base_entries(train_d), label_map=label_map)
         (base_src,) = build_sources([(base_items, "train features")])
+    fold_refit = (_fold_refit(cfg, init_ckpt, model, mcfg, train_d, base_src)
+                  if cfg.audit_every and dist.main else None)
 
     from model.evidential import positive_weight
 
     # (25,) weight of a positive example per label, the same for both heads (docs/MODEL.md)
-    pos_weight = positive_weight() if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64)
+    pos_weight = (positive_weight(action_pos_weight=tuple(cfg.action_pos_weight))
+                  if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64))
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
@@ -562,7 +643,8 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
             loss, per = model.objective(outp["raw"], b["y"].to(device), kl_epoch, loss=cfg.loss,
                                         anneal_epochs=cfg.kl_anneal_epochs,
                                         sample_weight=b["weight"].to(device),
-                                        reduction=cfg.loss_reduction, pos_weight=pos_weight)
+                                        reduction=cfg.loss_reduction, pos_weight=pos_weight,
+                                        kl_scale=cfg.kl_scale)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -577,12 +659,14 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
         sched.step()
         val = infer(model, src_v, batch_size=cfg.eval_batch_size, device=device, epoch=kl_epoch,
                     loss=cfg.loss, anneal_epochs=cfg.kl_anneal_epochs,
-                    objective_kw={"reduction": cfg.loss_reduction, "pos_weight": pos_weight})
+                    objective_kw={"reduction": cfg.loss_reduction, "pos_weight": pos_weight,
+                                  "kl_scale": cfg.kl_scale})
         u = None if val["alpha"] is None else 2.0 / (val["alpha"] + val["beta"])
         tab = M.classification_table(val_d.y, val["p"], u, label_map=label_map)
         row = {
             "epoch": epoch, "phase": cfg.phase, "lr": lr_used,
-            "kl_weight": model.head_kind.kl_weight(kl_epoch, cfg.kl_anneal_epochs),
+            "kl_weight": model.head_kind.kl_weight(kl_epoch, cfg.kl_anneal_epochs,
+                                                   cfg.kl_scale),
             "train_loss": tot / max(cnt, 1.0), "val_loss": val["loss"],
             "val_auc": _val_auc(val_d.y, val["p"]),
             "val_action_F1all": tab["action_F1all"], "val_reason_F1all": tab["reason_F1all"],
@@ -605,7 +689,7 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
             adir = out / "audit" / f"epoch{epoch:03d}"
             if dist.main:
                 _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, adir,
-                         device, cfg.eval_batch_size)
+                         device, cfg.eval_batch_size, fold_refit, epoch + 1)
             _barrier(dist)
             tables = (str(adir / "reweighting.parquet"),
                       str(adir / "augmentation_candidates.parquet"))

@@ -30,6 +30,7 @@ ARCH_FIELDS: dict[str, str] = {
     "dropout": "dropout", "freeze_backbone": "freeze_backbone", "grid": "grid",
 }
 MONITORS = ("val_loss", "val_auc")
+AUDIT_SCORES = ("auto", "in_sample", "out_of_fold")
 _DERIVED_KEYS = ("proposals_resolved", "boxes_resolved")
 
 
@@ -55,13 +56,16 @@ class TrainConfig:
     separate_selectors: bool = False  # SP
     # objective
     loss: str = "digamma"  # EDL loss: digamma | log | mse
-    kl_anneal_epochs: int = 10  # KL weight min(1, epoch / 10)
+    kl_anneal_epochs: int = 10  # KL weight kl_scale * min(1, epoch / 10)
+    kl_scale: float = 1.0  # the KL term's weight once annealed (docs/MODEL.md, Heads and losses)
     # both heads (docs/MODEL.md): group_mean = mean over actions + mean over explanations (the
     # OIA head's); sum = over the 25 labels (the paper's EDL objective)
     loss_reduction: str = "group_mean"
     # positive examples of the actions weigh [1, 1, 2, 2] (OIA's BCE pos_weight: left/right are
     # rare), explanations 1; False: all 1 (with loss_reduction=sum, the paper's EDL form)
     pos_weight: bool = True
+    # the positive weight of each action (F, S, L, R) when pos_weight is on; explanations 1
+    action_pos_weight: tuple[float, ...] = (1.0, 1.0, 2.0, 2.0)
     # SP: each per-action selector/head copy starts at phase 1 + sp_perturb * std * N(0, 1) per
     # tensor (seeded by the run's seed), so the copies can diverge; 0 = exact copies
     sp_perturb: float = 0.05
@@ -83,6 +87,10 @@ class TrainConfig:
     augment_table: str | None = None  # phase-2 AG table (split, file_name, transform, params)
     init: str | None = None  # checkpoint to start from (phase 2: the best phase-1 weights)
     audit_every: int = 0  # phase 2: re-compute the RW and AG tables every N epochs (0 = never)
+    # how --audit-every scores train: out_of_fold (fold models, crossfit.FoldRefit, with the
+    # folds of the --reweight table's audit), in_sample (the model being trained), or auto:
+    # out_of_fold when that audit was (bddoia audit --folds), else in_sample
+    audit_scores: str = "auto"
     proposals: str = "auto"  # auto | table | detector | grid
     boxes: str | None = None  # boxes Parquet (e.g. synth's boxes.parquet)
     detector_weights: str | None = None  # local torchvision state_dict (oia-r50)
@@ -113,6 +121,8 @@ class TrainConfig:
         for k in ("image_size", "grid"):
             if d.get(k) is not None:
                 d[k] = _pair(d[k], k, source)
+        if isinstance(d.get("action_pos_weight"), list):
+            d["action_pos_weight"] = tuple(float(v) for v in d["action_pos_weight"])
         try:
             return cls(**d)
         except TypeError as exc:
@@ -157,6 +167,11 @@ class TrainConfig:
         if self.loss_reduction not in REDUCTIONS:
             raise ConfigError(f"loss_reduction {self.loss_reduction!r} unknown; choose one of "
                               f"{REDUCTIONS}")
+        apw = tuple(self.action_pos_weight)
+        if len(apw) != 4 or not all(float(v) > 0 for v in apw):
+            raise ConfigError(f"action_pos_weight needs 4 values > 0 (F, S, L, R), got {apw}")
+        if not self.kl_scale >= 0:
+            raise ConfigError(f"kl_scale must be >= 0, got {self.kl_scale}")
         if not self.sp_perturb >= 0:
             raise ConfigError(f"sp_perturb must be >= 0, got {self.sp_perturb}")
         if self.early_stop not in MONITORS:
@@ -164,6 +179,9 @@ class TrainConfig:
         for k in ("epochs", "batch_size", "patience", "lr_step", "eval_batch_size"):
             if int(getattr(self, k)) < 1:
                 raise ConfigError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.audit_scores not in AUDIT_SCORES:
+            raise ConfigError(f"audit_scores {self.audit_scores!r} unknown; choose one of "
+                              f"{AUDIT_SCORES}")
         if self.audit_every < 0:
             raise ConfigError(f"audit_every must be >= 0, got {self.audit_every}")
         if self.audit_every and (self.phase != 2 or not get_head(self.head).evidential):
@@ -177,6 +195,7 @@ class TrainConfig:
         for k in ("image_size", "grid"):
             if d[k] is not None:
                 d[k] = list(d[k])
+        d["action_pos_weight"] = [float(v) for v in self.action_pos_weight]
         return d
 
 

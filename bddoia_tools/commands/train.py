@@ -13,6 +13,18 @@ from model.options import EDL_LOSSES, EVIDENCE_FUNCTIONS, REDUCTIONS
 from model.registry import list_models
 
 
+def _four_floats(v: str | None) -> tuple[float, ...] | None:
+    if v is None:
+        return None
+    try:
+        out = tuple(float(x) for x in v.split(","))
+    except ValueError:
+        out = ()
+    if len(out) != 4 or not all(x > 0 for x in out):
+        raise click.BadParameter(f"{v!r}: give 4 numbers > 0 as F,S,L,R, e.g. 1,1,2,2")
+    return out
+
+
 @click.command()
 @click.argument("splits_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "out", type=click.Path(file_okay=False, path_type=Path), required=True,
@@ -31,6 +43,12 @@ from model.registry import list_models
 @click.option("--pos-weight/--no-pos-weight", "pos_weight", default=None,
               help="Weigh positive actions [1, 1, 2, 2] (OIA's pos_weight) in both heads "
                    "(default on).")
+@click.option("--action-pos-weight", callback=lambda ctx, param, v: _four_floats(v),
+              default=None, metavar="F,S,L,R",
+              help="With --pos-weight: the positive weight of each action (default 1,1,2,2).")
+@click.option("--kl-scale", type=click.FloatRange(min=0), default=None,
+              help="EDL: weight of the annealed KL term once fully on (default 1; "
+                   "docs/MODEL.md, Heads and losses).")
 @click.option("--sp-perturb", type=click.FloatRange(min=0), default=None,
               help="SP: relative perturbation of each per-action copy at phase-2 start "
                    "(default 0.05; 0 = exact copies).")
@@ -61,6 +79,12 @@ from model.registry import list_models
 @click.option("--audit-every", type=click.IntRange(min=0), default=None,
               help="Phase 2: re-compute the RW and AG tables with the current model every N "
                    "epochs (through the audit library); 0 = never.")
+@click.option("--audit-scores", type=click.Choice(["auto", "in_sample", "out_of_fold"]),
+              default=None,
+              help="--audit-every: score train with fold models (out_of_fold; the folds of the "
+                   "--reweight table's `bddoia audit --folds` run, frozen backbone) or with the "
+                   "model being trained (in_sample); auto (default): out_of_fold when that audit "
+                   "was.")
 @click.option("--separate-selectors/--shared-selector", "separate_selectors", default=None,
               help="SP: one object selector per action.")
 @click.option("--top-k", type=click.IntRange(min=1), default=None, help="Objects kept (10).")
