@@ -37,7 +37,7 @@ import numpy as np
 
 from bddoia_tools.imaging import DEFAULT_MAX_BYTES, DEFAULT_MAX_PIXELS, ImageProbe, probe_files
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
-from bddoia_tools.near_dup import NearDupConfig, candidate_pairs, shortlist, verify_pairs
+from bddoia_tools.near_dup import NearDupConfig, find_candidates, shortlist, verify_pairs
 from bddoia_tools.oia_format import Dataset, Record, read_dataset, unsafe_path_reason
 from bddoia_tools.outputs import begin_outputs, commit_outputs
 from bddoia_tools.rules import RuleConfig, describe_violation, label_counts, learn_rules, violations
@@ -567,8 +567,7 @@ def _find_file_duplicates(
         edges += [(members[0], m, KIND_BYTES, 0.0) for m in members[1:]]
     reps.sort(key=lambda i: paths[i])
     hashes = np.array([probes[i].phash for i in reps], dtype=np.uint64)  # type: ignore[union-attr]
-    ii, jj, dd = candidate_pairs(hashes, near_cfg.hamming_radius,
-                                 near_cfg.max_candidates_per_image)
+    ii, jj, dd = find_candidates(hashes, near_cfg)
     say(f"Near-duplicate candidates: {len(ii):,} pairs within {near_cfg.hamming_radius} bits "
         f"among {len(reps):,} distinct files")
     thumbs = [probes[i].thumb_array() for i in reps]  # type: ignore[union-attr]

@@ -60,6 +60,15 @@ class NearDupConfig:
     #: distance (a pair stays when it is among the closest of either image); bounds every later
     #: stage to N·cap pairs. 0 disables the cap.
     max_candidates_per_image: int = 64
+    #: Stage 1 index: ``"bounded"`` (:func:`bounded_candidate_pairs`: work per image bounded,
+    #: so the search grows ~linearly on look-alike frames) or ``"exact"`` (every pair within
+    #: the radius, :func:`candidate_pairs`; ~N² work on dashcam data).
+    index: str = "bounded"
+    #: Bounded index: bits per table key, bit orders (tables = n_perms · (64 // key_bits)) and
+    #: the most images read from one bucket per probe (docs/CLEAN.md).
+    key_bits: int = 16
+    n_perms: int = 4
+    bucket_cap: int = 8
     #: Stage 1b cap: each image keeps at most this many prefilter survivors, its closest by
     #: coarse distance (a pair stays when it is among the closest of either image). Dashcam data
     #: holds many similar frames, so without a cap the pairs to verify grow ~N²; with it they
@@ -94,6 +103,16 @@ class NearDupConfig:
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Element-wise Hamming distance of two ``uint64`` arrays."""
     return np.bitwise_count(np.bitwise_xor(a, b)).astype(np.int64)
+
+
+def unique_ints(x: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of an int array, by sorting.
+
+    ``np.unique`` of numpy 2.4 takes a hash-table path for plain values that is ~50x slower
+    than a sort on millions of int64 pair codes (4.3 s vs 0.08 s for 2 M on this machine).
+    """
+    y = np.sort(np.asarray(x).ravel())
+    return y[np.r_[True, y[1:] != y[:-1]]] if len(y) else y
 
 
 def _masks(bits: int, k: int) -> np.ndarray:
@@ -183,7 +202,7 @@ def candidate_pairs(
                 part.append(qi[keep] * n + qj[keep])
         if not part:
             continue
-        code = np.unique(np.concatenate(part))  # (query, partner), found by several chunks/masks
+        code = unique_ints(np.concatenate(part))  # (query, partner), found by several chunks/masks
         if capped:
             qi, qj = code // n, code % n
             dist = hamming(h[qi], h[qj])
@@ -197,9 +216,149 @@ def candidate_pairs(
         found.append(code)
     if not found:
         return empty, empty, empty
-    code = np.unique(np.concatenate(found))  # dedupe pairs kept by both images / several blocks
+    code = unique_ints(np.concatenate(found))  # dedupe pairs kept by both images / several blocks
     ii, jj = code // n, code % n
     return ii, jj, hamming(h[ii], h[jj])
+
+
+def bit_permutations(n_perms: int, seed: int = 0) -> list[np.ndarray]:
+    """``n_perms`` fixed, seeded random orders of the 64 hash bits, bit 63 last.
+
+    Bit 63 of a pHash is the DC coefficient against the median: always set, so it carries
+    nothing and goes where no chunk uses it (``64 // key_bits`` chunks leave the last bits).
+    """
+    rng = np.random.default_rng(seed)
+    return [np.r_[rng.permutation(63), 63] for _ in range(n_perms)]
+
+
+def permute_bits(hashes: np.ndarray, perm: np.ndarray) -> np.ndarray:
+    """``(N,)`` uint64 whose most significant bit is bit ``perm[0]`` of each hash, and so on."""
+    h = np.ascontiguousarray(hashes, dtype="<u8")
+    bits = np.unpackbits(h.view(np.uint8).reshape(-1, 8), axis=1, bitorder="little")  # (N, 64)
+    out = np.packbits(bits[:, np.asarray(perm)[::-1]], axis=1, bitorder="little")
+    return np.ascontiguousarray(out).view("<u8").ravel().astype(np.uint64)
+
+
+def bounded_candidate_pairs(
+    hashes: np.ndarray,
+    radius: int,
+    max_per_image: int = 0,
+    key_bits: int = 16,
+    n_perms: int = 4,
+    bucket_cap: int = 8,
+    seed: int = 0,
+    block: int = 8192,
+    exact_factor: int = 4,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs within ``radius`` bits found with bounded work per image (dashcam look-alikes).
+
+    Exact radius search cannot be sub-quadratic on dashcam data: look-alike frames put ~N²
+    pairs within 16 bits, and the exact lookup touches all of them before any cap. Here each
+    of ``n_perms`` fixed bit orders (:func:`bit_permutations`) is cut into
+    ``m = 64 // key_bits`` chunks; each chunk, rotated to the top of the hash, is one table:
+    the images sorted by that rotated hash, so a chunk value is one contiguous bucket, ordered
+    inside by the remaining bits. Every image probes each table with its own chunk value and
+    its ``key_bits`` one-bit flips. A bucket holding more images than the probe's cap (a run
+    of look-alike frames) is read only over that many images around the query's own position
+    in the sort, i.e. those that also share the next bits. The cap is ``bucket_cap`` for the
+    one-bit flips and ``exact_factor · bucket_cap`` for the query's own chunk value (the probe
+    that most near duplicates match). Work per image is therefore at most
+    ``tables · (exact_factor + key_bits) · bucket_cap`` comparisons (16 tables · 20 · 8 =
+    2,560 for the defaults), whatever ``N``.
+
+    Guarantee: when no probed bucket is over its cap, every pair within ``2·m - 1`` bits
+    (7 for the defaults) is found (pigeonhole on one bit order: some chunk differs in at most
+    one bit); farther pairs up to ``radius`` are found when some chunk of some order differs
+    in at most one bit. Never returns a pair farther than ``radius``. Deterministic: the bit
+    orders are fixed by ``seed`` and ties in the sort are broken by index.
+
+    Args:
+        hashes: ``(N,)`` uint64.
+        radius: pairs farther than this many bits are never returned.
+        max_per_image: as :func:`candidate_pairs` (each image keeps its closest by Hamming
+            distance, ties by index, among the pairs found; 0 = all).
+        key_bits: bits per chunk (table key).
+        n_perms: bit orders (tables = ``n_perms · (64 // key_bits)``).
+        bucket_cap: most images read from one bucket per one-bit-flip probe.
+        seed: seed of the bit orders.
+        block: query images per round (bounds memory).
+        exact_factor: the query's own bucket is read over ``exact_factor · bucket_cap`` images.
+
+    Returns:
+        ``(i, j, distance)`` int64 arrays, sorted by ``(i, j)``, each pair once.
+    """
+    h = np.ascontiguousarray(hashes, dtype=np.uint64)
+    n = len(h)
+    empty = np.zeros(0, dtype=np.int64)
+    if n < 2:
+        return empty, empty, empty
+    shift = np.uint64(64 - key_bits)
+    low = np.uint64((1 << (64 - key_bits)) - 1)
+    masks = _masks(key_bits, 1)
+    tables = []
+    for perm in bit_permutations(n_perms, seed):
+        for c in range(64 // key_bits):
+            v = permute_bits(h, np.roll(perm, -c * key_bits))  # chunk c on top
+            order = np.argsort(v, kind="stable")
+            sv = v[order]
+            keys = sv >> shift
+            ustart = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # bucket starts
+            ucnt = np.diff(np.r_[ustart, n])
+            tables.append((v, order, sv, keys[ustart], ustart, ucnt))
+    found: list[np.ndarray] = []
+    for lo in range(0, n, block):
+        idx = np.arange(lo, min(n, lo + block), dtype=np.int64)
+        part: list[np.ndarray] = []
+        for v, order, sv, uk, ustart, ucnt in tables:
+            vq = v[idx]
+            for mask in masks:
+                cap = bucket_cap * (exact_factor if mask == 0 else 1)
+                qk = (vq >> shift) ^ mask
+                pos = np.minimum(np.searchsorted(uk, qk), len(uk) - 1)
+                hit = uk[pos] == qk
+                qi, start, cnt = idx[hit], ustart[pos[hit]], ucnt[pos[hit]]
+                over = np.flatnonzero(cnt > cap)
+                if len(over):
+                    # the cap images around the query's place in the bucket
+                    at = np.searchsorted(sv, (qk[hit][over] << shift) | (vq[hit][over] & low))
+                    s0, c0 = start[over], cnt[over]
+                    start[over] = np.clip(at - cap // 2, s0, s0 + c0 - cap)
+                    cnt[over] = cap
+                tot = int(cnt.sum())
+                if tot == 0:
+                    continue
+                rep_i = np.repeat(qi, cnt)
+                first = np.repeat(start - (np.cumsum(cnt) - cnt), cnt)
+                rep_j = order[first + np.arange(tot, dtype=np.int64)]
+                keep = rep_i != rep_j
+                rep_i, rep_j = rep_i[keep], rep_j[keep]
+                keep = hamming(h[rep_i], h[rep_j]) <= radius
+                a, b = rep_i[keep], rep_j[keep]
+                part.append(np.minimum(a, b) * n + np.maximum(a, b))
+        if part:
+            found.append(unique_ints(np.concatenate(part)))
+    if not found:
+        return empty, empty, empty
+    code = unique_ints(np.concatenate(found))
+    ii, jj = code // n, code % n
+    d = hamming(h[ii], h[jj])
+    if max_per_image > 0:
+        keep = cap_per_image(ii, jj, d, max_per_image)
+        ii, jj, d = ii[keep], jj[keep], d[keep]
+    return ii, jj, d
+
+
+def find_candidates(hashes: np.ndarray, cfg: NearDupConfig | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stage 1 as configured: :func:`bounded_candidate_pairs` (default) or the exact
+    :func:`candidate_pairs` (``cfg.index == "exact"``)."""
+    cfg = cfg or NearDupConfig()
+    if cfg.index == "exact":
+        return candidate_pairs(hashes, cfg.hamming_radius, cfg.max_candidates_per_image)
+    if cfg.index != "bounded":
+        raise ValueError(f"unknown near-duplicate index {cfg.index!r} (bounded or exact)")
+    return bounded_candidate_pairs(hashes, cfg.hamming_radius, cfg.max_candidates_per_image,
+                                   cfg.key_bits, cfg.n_perms, cfg.bucket_cap)
 
 
 # ----------------------------------------------------------------------------- stage 2
@@ -381,14 +540,16 @@ def verify_pairs(
 
     ``zoom``: per pair, whether to search zooms (default: every pair). ``pool``: an already
     started process pool to use instead of starting one. ``workers`` > 1 (0 = all cores) scores chunks of pairs in a process pool when there are
-    enough pairs to pay for it; the result does not depend on ``workers``.
+    enough pairs to pay for it; the result does not depend on ``workers``. ``0`` means the CPUs
+    this process may use (:func:`bddoia_tools.parallel.available_cpus`: affinity and cgroup
+    quota), not the machine's count.
     """
-    import os
+    from bddoia_tools.parallel import available_cpus
 
     cfg = cfg or NearDupConfig()
     zs = [True] * len(ii) if zoom is None else np.asarray(zoom, bool).tolist()
     pairs = list(zip(ii.tolist(), jj.tolist(), zs, strict=True))
-    n = workers or os.cpu_count() or 1
+    n = workers or available_cpus()
     if n <= 1 or len(pairs) < 4 * chunk:
         return np.array([pair_score(thumbs[i], thumbs[j], cfg, stop_below, z) for i, j, z in pairs],
                         dtype=np.float64)
@@ -430,18 +591,34 @@ def cap_per_image(ii: np.ndarray, jj: np.ndarray, key: np.ndarray, k: int) -> np
     """Mask of the pairs among the ``k`` smallest ``key`` of image ``ii`` or of image ``jj``.
 
     Ties are broken by pair position, so the result is deterministic. ``k <= 0`` keeps all.
+    Endpoint, key rank and pair position are packed into one int64 and sorted once (a
+    3-key ``np.lexsort`` of millions of pairs is several times slower).
     """
     m = len(ii)
     if k <= 0 or m == 0:
         return np.ones(m, dtype=bool)
-    ends = np.concatenate([ii, jj])  # (2m,) each pair once per endpoint
+    key = np.asarray(key)
+    if np.issubdtype(key.dtype, np.integer) and key.min() >= 0:
+        rk = key.astype(np.int64)
+    else:  # dense rank: equal keys share a rank, order kept
+        o = np.argsort(key, kind="stable")
+        sk = key[o]
+        rk = np.empty(m, dtype=np.int64)
+        rk[o] = np.cumsum(np.r_[0, sk[1:] != sk[:-1]])
+    ends = np.concatenate([ii, jj]).astype(np.int64)  # (2m,) each pair once per endpoint
     pid = np.concatenate([np.arange(m), np.arange(m)])
-    order = np.lexsort((pid, np.concatenate([key, key]), ends))
-    e = ends[order]
+    rk2 = np.concatenate([rk, rk])
+    bp, br = int(m - 1).bit_length() or 1, int(rk.max()).bit_length() or 1
+    if bp + br + (int(ends.max()).bit_length() or 1) <= 63:
+        packed = np.sort((ends << (br + bp)) | (rk2 << bp) | pid)
+        e, p = packed >> (br + bp), packed & ((1 << bp) - 1)
+    else:
+        order = np.lexsort((pid, rk2, ends))
+        e, p = ends[order], pid[order]
     first = np.flatnonzero(np.r_[True, e[1:] != e[:-1]])  # start of each endpoint's run
     rank = np.arange(2 * m) - np.repeat(first, np.diff(np.r_[first, 2 * m]))
     keep = np.zeros(m, dtype=bool)
-    keep[pid[order][rank < k]] = True
+    keep[p[rank < k]] = True
     return keep
 
 
@@ -479,7 +656,7 @@ def find_near_duplicates(
         ``(i, j, hamming_distance, score)`` of the verified pairs, ``i < j``, sorted.
     """
     cfg = cfg or NearDupConfig()
-    ii, jj, d = candidate_pairs(hashes, cfg.hamming_radius, cfg.max_candidates_per_image)
+    ii, jj, d = find_candidates(hashes, cfg)
     ii, jj, d, cd = shortlist(thumbs, ii, jj, d, cfg)
     scores = verify_pairs(thumbs, ii, jj, cfg, workers=workers, zoom=cd <= cfg.zoom_coarse_max)
     ok = scores <= cfg.block_threshold

@@ -240,3 +240,123 @@ def test_candidate_cap_keeps_each_images_closest_and_equals_uncapped_when_large(
             if b in top[a] or a in top[b]}
     assert set(zip(ii.tolist(), jj.tolist(), strict=True)) == want
     assert len(want) <= 3 * len(h)
+
+
+# ----------------------------------------------------------------------------- bounded index
+
+
+def test_unique_ints_equals_np_unique():
+    from bddoia_tools.near_dup import unique_ints
+
+    x = np.random.default_rng(0).integers(0, 1000, 5000)
+    assert np.array_equal(unique_ints(x), np.unique(x))
+    assert unique_ints(np.zeros(0, np.int64)).tolist() == []
+
+
+def test_permute_bits_moves_perm0_to_the_top():
+    from bddoia_tools.near_dup import bit_permutations, permute_bits
+
+    perm = np.r_[5, np.delete(np.arange(64), 5)]
+    h = np.array([1 << 5, 1, 0], dtype=np.uint64)
+    # bit 5 -> bit 63; bit 0 (second in the order) -> bit 62
+    assert permute_bits(h, perm).tolist() == [1 << 63, 1 << 62, 0]
+    for p in bit_permutations(3):
+        assert sorted(p.tolist()) == list(range(64)) and p[-1] == 63  # DC bit last
+        assert np.array_equal(np.bitwise_count(permute_bits(h, p)), np.bitwise_count(h))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 120), r=st.integers(0, 20),
+       planted=st.integers(0, 30))
+def test_bounded_index_is_exact_within_7_bits_and_never_beyond_radius(seed, n, r, planted):
+    from bddoia_tools.near_dup import bounded_candidate_pairs
+
+    rng = np.random.default_rng(seed)
+    h = rng.integers(0, 2**63, n, dtype=np.int64).astype(np.uint64) << np.uint64(1)
+    for _ in range(planted):
+        a, b = rng.integers(0, n, 2)
+        flip = sum(1 << int(x) for x in rng.choice(64, int(rng.integers(0, 10)), replace=False))
+        h[b] = h[a] ^ np.uint64(flip)
+    truth = _brute(h, r)
+    # no bucket over its cap: every pair within min(r, 7) bits (4 chunks of 16, one-bit probes)
+    i, j, d = bounded_candidate_pairs(h, r, bucket_cap=10**6)
+    got = list(zip(i.tolist(), j.tolist(), strict=True))
+    assert got == sorted(set(got)) and set(got) <= truth
+    assert (d == hamming(h[i], h[j])).all()
+    assert {p for p in truth if hamming(h[[p[0]]], h[[p[1]]])[0] <= 7} <= set(got)
+    # default caps: still a subset of the exact answer, independent of the block size
+    small = bounded_candidate_pairs(h, r)
+    assert set(zip(small[0].tolist(), small[1].tolist(), strict=True)) <= truth
+    again = bounded_candidate_pairs(h, r, block=7)
+    assert all(np.array_equal(x, y) for x, y in zip(small, again, strict=True))
+
+
+def _look_alike_cluster() -> tuple[np.ndarray, int, int]:
+    """400 frames within 6 bits of one scene hash (one bucket per table), plus a true pair."""
+    rng = np.random.default_rng(11)
+    base = np.uint64(0x5A5A_F0F0_3C3C_9696)
+    flips = [sum(1 << int(b) for b in rng.choice(63, 6, replace=False)) for _ in range(400)]
+    h = np.array([base ^ np.uint64(f) for f in flips], dtype=np.uint64)
+    h[[123, 321]] = [base ^ np.uint64(0b1011), base ^ np.uint64(0b1010)]  # 1 bit apart
+    return h, 123, 321
+
+
+def test_bounded_index_bounds_work_in_a_look_alike_cluster_and_keeps_the_true_pair():
+    from bddoia_tools.near_dup import bounded_candidate_pairs
+
+    h, x, y = _look_alike_cluster()
+    exact = candidate_pairs(h, 16)
+    assert len(exact[0]) == 400 * 399 // 2  # every frame within 12 bits of every other
+    i, j, d = bounded_candidate_pairs(h, 16, max_per_image=8)
+    pairs = dict(zip(zip(i.tolist(), j.tolist(), strict=True), d.tolist(), strict=True))
+    assert pairs[(x, y)] == 1  # the true duplicate survives the bucket and per-image caps
+    assert len(pairs) <= 8 * 400  # at most max_per_image per image, not 79,800
+    # per image at most tables * (exact_factor + key_bits) * bucket_cap partners were read
+    i, j, _ = bounded_candidate_pairs(h, 16)
+    per_image = np.bincount(np.r_[i, j], minlength=len(h))
+    assert per_image.max() <= 16 * (4 + 16) * 8 * 2  # found from its own and its partners' probes
+
+
+def test_find_candidates_dispatches_on_the_index():
+    from bddoia_tools.near_dup import bounded_candidate_pairs, find_candidates
+
+    h, _, _ = _look_alike_cluster()
+    exact = find_candidates(h, NearDupConfig(index="exact"))
+    assert all(np.array_equal(a, b) for a, b in zip(exact, candidate_pairs(h, 16, 64), strict=True))
+    bounded = find_candidates(h, NearDupConfig())
+    assert all(np.array_equal(a, b) for a, b in zip(bounded, bounded_candidate_pairs(h, 16, 64),
+                                                       strict=True))
+    with pytest.raises(ValueError, match="unknown near-duplicate index 'faiss'"):
+        find_candidates(h, NearDupConfig(index="faiss"))
+
+
+def test_cap_per_image_packed_sort_equals_lexsort():
+    from bddoia_tools.near_dup import cap_per_image
+
+    rng = np.random.default_rng(4)
+    ii = rng.integers(0, 50, 3000)
+    jj = rng.integers(0, 50, 3000)
+    dist = rng.integers(0, 17, 3000)
+    # the same order given as floats takes the dense-rank path
+    assert np.array_equal(cap_per_image(ii, jj, dist, 5), cap_per_image(ii, jj, dist / 17.0, 5))
+    ends, pid = np.r_[ii, jj], np.r_[np.arange(3000), np.arange(3000)]
+    order = np.lexsort((pid, np.r_[dist, dist], ends))
+    e = ends[order]
+    first = np.flatnonzero(np.r_[True, e[1:] != e[:-1]])
+    rank = np.arange(6000) - np.repeat(first, np.diff(np.r_[first, 6000]))
+    want = np.zeros(3000, bool)
+    want[pid[order][rank < 5]] = True
+    assert np.array_equal(cap_per_image(ii, jj, dist, 5), want)
+
+
+def test_verify_pairs_default_workers_follow_available_cpus(monkeypatch):
+    from bddoia_tools import parallel
+    from bddoia_tools.near_dup import verify_pairs
+
+    monkeypatch.setattr(parallel, "available_cpus", lambda: 1)
+    monkeypatch.setattr(parallel, "pool_context", lambda: pytest.fail("no pool on 1 CPU"))
+    rng = np.random.default_rng(0)
+    thumbs = [rng.integers(0, 255, (54, 96), dtype=np.uint8) for _ in range(40)]
+    ii, jj = np.triu_indices(40, 1)
+    s = verify_pairs(thumbs, ii, jj, NearDupConfig(), workers=0, chunk=16)
+    assert len(s) == len(ii) == 780
