@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-base", type=int, default=1500, help="base scenes when building")
     ap.add_argument("--size", default="1280x720", help="image size when building, WxH")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--workers", type=int, default=0, help="0 = the CPUs this process may use")
     ap.add_argument("--tools", default=",".join(TOOLS))
     ap.add_argument("--baseline-src", type=Path, default=None,
                     help="also run bddoia from this older checkout (tool bddoia@base), e.g. made "
@@ -335,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--child", choices=TOOLS, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.workers <= 0:
+        from bddoia_tools.parallel import available_cpus
+
+        args.workers = available_cpus()
     if args.child:
         _child(args.child, args.folder, args.workers, args.result)
         return 0

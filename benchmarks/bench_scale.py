@@ -10,17 +10,25 @@ images (``--near-frac``) get a planted near duplicate (one of the six perturbati
 
 For each size, in one child process per size (so peak RSS is its own):
 
-- ``new``: the current pipeline (``NearDupConfig()`` defaults);
-- ``old``: the pipeline before the per-image caps and the zoom cascade
-  (``max_candidates_per_image=0``, ``max_verify_per_image=0``, ``zoom_coarse_max=inf``), on the same hashes in the same run.
-  Its verification is run only up to ``--old-max-verify`` pairs (quadratic: at 100k it would
-  take hours); above that its candidate and prefilter counts are still printed.
+- ``new``: the current pipeline (``NearDupConfig()`` defaults: the bounded index,
+  ``near_dup.bounded_candidate_pairs``);
+- ``exact``: the same with the exact multi-index search (``index="exact"``, every pair within
+  the radius, then the per-image cap), the stage 1 of the previous version;
+- ``old``: the pipeline before the per-image caps and the zoom cascade (exact search,
+  ``max_candidates_per_image=0``, ``max_verify_per_image=0``, ``zoom_coarse_max=inf``), on the
+  same hashes in the same run. Its verification is run only up to ``--old-max-verify`` pairs
+  (quadratic: at 100k it would take hours); above that its candidate and prefilter counts are
+  still printed.
+- ``base`` (with ``--baseline-src DIR``, an older checkout unpacked by ``git archive``): that
+  checkout's own ``benchmarks/bench_scale.py`` child, variant ``new``, importing its own
+  ``bddoia_tools``, on the same hash set in the same run.
 
 Then the fitted growth exponent ``b`` of ``seconds ~ N^b`` (least squares on log-log) for each.
 
 Usage::
 
     python benchmarks/bench_scale.py --sizes 5000,25000,100000 --workers 2
+    python benchmarks/bench_scale.py --sizes 5000,25000 --variants new,exact,base --baseline-src /tmp/base
     python benchmarks/bench_scale.py --sizes 2000,4000 --cache /tmp/bench_scale   # quick
 """
 
@@ -98,18 +106,20 @@ def _groups_recall(n: int, ii: np.ndarray, jj: np.ndarray, a: np.ndarray, b: np.
 
 def child(path: Path, variant: str, workers: int, old_max_verify: int) -> dict:
     """One variant on one hash set; prints JSON (seconds per stage, counts, recall, peak RSS)."""
-    from bddoia_tools.near_dup import NearDupConfig, candidate_pairs, shortlist, verify_pairs
+    from bddoia_tools.near_dup import NearDupConfig, find_candidates, shortlist, verify_pairs
     from bddoia_tools.parallel import pool_context
 
     z = np.load(path)
     hashes, thumbs = z["hashes"], list(z["thumbs"])
     cfg = NearDupConfig()
+    if variant == "exact":
+        cfg = NearDupConfig(index="exact")
     if variant == "old":
-        cfg = NearDupConfig(max_candidates_per_image=0, max_verify_per_image=0,
+        cfg = NearDupConfig(index="exact", max_candidates_per_image=0, max_verify_per_image=0,
                             zoom_coarse_max=math.inf)
     out: dict = {"images": len(hashes), "variant": variant}
     t = time.perf_counter()
-    ii, jj, d = candidate_pairs(hashes, cfg.hamming_radius, cfg.max_candidates_per_image)
+    ii, jj, d = find_candidates(hashes, cfg)
     out["t_candidates"] = time.perf_counter() - t
     out["candidates"] = len(ii)
     t = time.perf_counter()
@@ -147,15 +157,21 @@ def main() -> None:
     ap.add_argument("--render", default="192x108", help="render size of each scene, WxH")
     ap.add_argument("--near-frac", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--workers", type=int, default=0, help="0 = the CPUs this process may use")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="older checkout (git archive) run as variant 'base' on the same hashes")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/bench_scale"))
     ap.add_argument("--old-max-verify", type=int, default=60_000)
     ap.add_argument("--variants", default="new,old")
     ap.add_argument("--old-max-n", type=int, default=25_000,
-                    help="run the old pipeline only up to this many images (its candidate "
-                    "pairs grow ~N²: ~30 M at 100k, several GB)")
+                    help="run the variants other than new only up to this many images (their "
+                    "exact search touches ~N² bucket hits; old's candidates are ~30 M at 100k)")
     ap.add_argument("--child", nargs=2, metavar=("NPZ", "VARIANT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.workers <= 0:
+        from bddoia_tools.parallel import available_cpus
+
+        a.workers = available_cpus()
     if a.child:
         print(json.dumps(child(Path(a.child[0]), a.child[1], a.workers, a.old_max_verify)))
         return
@@ -168,17 +184,24 @@ def main() -> None:
         print(f"hash set {n}: {path} ({time.perf_counter() - t:.0f} s to build or load)",
               file=sys.stderr)
         for v in a.variants.split(","):
-            if v == "old" and n > a.old_max_n:
+            if v != "new" and n > a.old_max_n:
                 continue
-            res = subprocess.run([sys.executable, __file__, "--child", str(path), v, "--workers",
-                                  str(a.workers), "--old-max-verify", str(a.old_max_verify)],
-                                 capture_output=True, text=True)
+            script, env = __file__, None
+            if v == "base":
+                if a.baseline_src is None:
+                    sys.exit("variant 'base' needs --baseline-src DIR")
+                script = str(a.baseline_src / "benchmarks" / "bench_scale.py")
+                env = {**os.environ, "PYTHONPATH": str(a.baseline_src)}
+            res = subprocess.run([sys.executable, script, "--child", str(path),
+                                  "new" if v == "base" else v, "--workers", str(a.workers),
+                                  "--old-max-verify", str(a.old_max_verify)],
+                                 capture_output=True, text=True, env=env)
             if res.returncode != 0:
                 sys.exit(f"{v} at {n} failed:\n{res.stderr[-3000:]}")
-            rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+            rows.append({**json.loads(res.stdout.strip().splitlines()[-1]), "variant": v})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # each row as it comes
     print(f"Index stages on hashes+thumbnails of scenes rendered at {w}x{h} (no image files); "
-          f"{a.workers} workers on {os.cpu_count()} cores")
+          f"{a.workers} workers; {os.cpu_count()} CPUs on the machine")
     head = (f"{'variant':<7} {'images':>8} {'candidates':>11} {'to verify':>10} {'verified':>9} "
             f"{'recall':>7} {'cand s':>7} {'pref s':>7} {'verify s':>9} {'total s':>8} {'peak RSS':>9}")
     print(head)
@@ -205,11 +228,13 @@ def main() -> None:
                   + ", ".join(f"{n:,}" for n in ns))
     by = {(r["variant"], r["images"]): r for r in rows}
     for n in sorted({r["images"] for r in rows}):
-        o, nw = by.get(("old", n)), by.get(("new", n))
-        if o and nw and o["total"] and nw["total"]:
-            print(f"at {n:,} images: new is {o['total'] / nw['total']:.1f}x faster than old "
-                  f"(same hashes, same run)")
-    for v in ("new", "old"):
+        nw = by.get(("new", n))
+        for v in ("exact", "base", "old"):
+            o = by.get((v, n))
+            if o and nw and o["total"] and nw["total"]:
+                print(f"at {n:,} images: new is {o['total'] / nw['total']:.1f}x faster than {v} "
+                      f"(same hashes, same run)")
+    for v in ("new", "exact", "base", "old"):
         cs = [(r["images"], r["candidates"]) for r in rows if r["variant"] == v]
         vs = [(r["images"], r["to_verify"]) for r in rows if r["variant"] == v]
         if len(cs) >= 2:
