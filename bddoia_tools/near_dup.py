@@ -1,11 +1,17 @@
 """Near-duplicate search in two stages: pHash candidates, then verification on thumbnails.
 
-Stage 1, :func:`candidate_pairs`: multi-index hashing (Norouzi et al., 2012) over the 64-bit
-pHashes. The hash is cut into ``m`` chunks of 4..16 bits; if two hashes differ in at most ``r`` bits,
-some chunk differs in at most ``r // m`` bits (pigeonhole). For every chunk table and every
-probe mask of at most ``r // m`` bits, all probes of all images are looked up at once in a
-bucket-count array (vectorised numpy), so the work is ``O(N · probes)`` plus the candidates
-found, never an N×N matrix; ``m`` is chosen per run to minimise that work (:func:`chunk_plan`). Each candidate's full Hamming distance is then checked.
+Stage 1, :func:`find_candidates`: pairs of 64-bit pHashes within a Hamming radius. The default,
+:func:`bounded_candidate_pairs`, bounds the work per image: 16 tables (4 seeded bit orders × 4
+chunks of 16 bits), each image probes its chunk value and its one-bit flips, and a bucket of
+look-alike frames is read only around the query's own place in it, so the search grows about
+linearly even when dashcam frames crowd a few buckets. The exact alternative,
+:func:`candidate_pairs` (``index="exact"``), is multi-index hashing (Norouzi et al., 2012): the
+hash is cut into ``m`` chunks of 4..16 bits; if two hashes differ in at most ``r`` bits, some
+chunk differs in at most ``r // m`` bits (pigeonhole). For every chunk table and every probe mask
+of at most ``r // m`` bits, all probes of all images are looked up at once in a bucket-count
+array (vectorised numpy), so the work is ``O(N · probes)`` plus the bucket hits, never an N×N
+matrix; but on look-alike frames the hits themselves grow ~N². Each candidate's full Hamming
+distance is checked in both.
 
 Stage 1b, :func:`prefilter`: most candidates are merely similar dashcam frames. Each thumbnail
 is shrunk to 24×14 and replaced by its grey-level ranks; pairs whose mean rank difference is
@@ -72,8 +78,10 @@ class NearDupConfig:
     #: Stage 1b cap: each image keeps at most this many prefilter survivors, its closest by
     #: coarse distance (a pair stays when it is among the closest of either image). Dashcam data
     #: holds many similar frames, so without a cap the pairs to verify grow ~N²; with it they
-    #: are at most N·cap. 0 disables the cap.
-    max_verify_per_image: int = 8
+    #: are at most N·cap. 4: on bench_scale's look-alike frames every planted pair that reaches
+    #: this stage is the closest survivor of one of its images (cap 1 would keep all of them at
+    #: 25k and 100k), and 4 verifies 40 % fewer pairs than 8. 0 disables the cap.
+    max_verify_per_image: int = 4
     #: Zoom search only for pairs whose coarse distance is at most this: zoomed near duplicates
     #: stay below 0.057 (calibration, docs/CLEAN.md), shifted ones reach 0.114 and are mostly
     #: aligned at zoom 1 by phase correlation. Above it a pair is scored at zoom 1 only, unless
@@ -275,8 +283,10 @@ def bounded_candidate_pairs(
     Args:
         hashes: ``(N,)`` uint64.
         radius: pairs farther than this many bits are never returned.
-        max_per_image: as :func:`candidate_pairs` (each image keeps its closest by Hamming
-            distance, ties by index, among the pairs found; 0 = all).
+        max_per_image: when > 0, each image keeps the ``max_per_image`` closest (Hamming
+            distance, then index) of the partners its own probes read, and a pair stays when
+            either image keeps it (at most ``N * max_per_image`` pairs; memory bounded per
+            block). 0 = all pairs read.
         key_bits: bits per chunk (table key).
         n_perms: bit orders (tables = ``n_perms · (64 // key_bits)``).
         bucket_cap: most images read from one bucket per one-bit-flip probe.
@@ -295,6 +305,11 @@ def bounded_candidate_pairs(
     shift = np.uint64(64 - key_bits)
     low = np.uint64((1 << (64 - key_bits)) - 1)
     masks = _masks(key_bits, 1)
+    pack_d = max(1, (n - 1).bit_length())  # partner index bits
+    pack_q = pack_d + 7  # distance 0..64 in 7 bits, the query above it
+    if pack_q + pack_d > 63:
+        raise ValueError(f"bounded_candidate_pairs packs pair codes in 63 bits: {n:,} hashes "
+                         "is too many (use index='exact')")
     tables = []
     for perm in bit_permutations(n_perms, seed):
         for c in range(64 // key_bits):
@@ -332,20 +347,24 @@ def bounded_candidate_pairs(
                 rep_j = order[first + np.arange(tot, dtype=np.int64)]
                 keep = rep_i != rep_j
                 rep_i, rep_j = rep_i[keep], rep_j[keep]
-                keep = hamming(h[rep_i], h[rep_j]) <= radius
-                a, b = rep_i[keep], rep_j[keep]
-                part.append(np.minimum(a, b) * n + np.maximum(a, b))
-        if part:
-            found.append(unique_ints(np.concatenate(part)))
+                dist = hamming(h[rep_i], h[rep_j])
+                keep = dist <= radius
+                # (query, distance, partner) packed so one sort ranks each query's partners
+                part.append((rep_i[keep] << pack_q) | (dist[keep] << pack_d) | rep_j[keep])
+        if not part:
+            continue
+        code = unique_ints(np.concatenate(part))  # read by several tables/probes
+        q, p = code >> pack_q, code & ((1 << pack_d) - 1)
+        if max_per_image > 0:  # each query keeps its closest partners (distance, then index)
+            run = np.flatnonzero(np.r_[True, q[1:] != q[:-1]])
+            rank = np.arange(len(q)) - np.repeat(run, np.diff(np.r_[run, len(q)]))
+            q, p = q[rank < max_per_image], p[rank < max_per_image]
+        found.append(np.minimum(q, p) * n + np.maximum(q, p))
     if not found:
         return empty, empty, empty
-    code = unique_ints(np.concatenate(found))
+    code = unique_ints(np.concatenate(found))  # a pair stays when either image kept it
     ii, jj = code // n, code % n
-    d = hamming(h[ii], h[jj])
-    if max_per_image > 0:
-        keep = cap_per_image(ii, jj, d, max_per_image)
-        ii, jj, d = ii[keep], jj[keep], d[keep]
-    return ii, jj, d
+    return ii, jj, hamming(h[ii], h[jj])
 
 
 def find_candidates(hashes: np.ndarray, cfg: NearDupConfig | None = None,
