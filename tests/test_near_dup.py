@@ -360,3 +360,14 @@ def test_verify_pairs_default_workers_follow_available_cpus(monkeypatch):
     ii, jj = np.triu_indices(40, 1)
     s = verify_pairs(thumbs, ii, jj, NearDupConfig(), workers=0, chunk=16)
     assert len(s) == len(ii) == 780
+
+
+def test_coarse_distances_are_exact_mean_rank_differences():
+    t = np.arange(54 * 96, dtype=np.uint32).reshape(54, 96) % 251
+    thumbs = [t.astype(np.uint8), (255 - t).astype(np.uint8), np.roll(t, 3, axis=1).astype(np.uint8)]
+    sig = coarse_signatures(thumbs)
+    ii, jj = np.array([0, 0, 1, 2]), np.array([1, 2, 2, 2])
+    want = [np.abs(np.rint(sig[a] * 336) - np.rint(sig[b] * 336)).sum() / 336**2
+            for a, b in zip(ii, jj, strict=True)]
+    got = coarse_distances(sig, ii, jj, batch=3)  # batches must not matter
+    assert got.tolist() == want and got[3] == 0.0
