@@ -305,6 +305,7 @@ def bounded_candidate_pairs(
     shift = np.uint64(64 - key_bits)
     low = np.uint64((1 << (64 - key_bits)) - 1)
     masks = _masks(key_bits, 1)
+    direct = key_bits <= 18  # bucket arrays of 2**key_bits entries; wider keys: searchsorted
     pack_d = max(1, (n - 1).bit_length())  # partner index bits
     pack_q = pack_d + 7  # distance 0..64 in 7 bits, the query above it
     if pack_q + pack_d > 63:
@@ -317,6 +318,10 @@ def bounded_candidate_pairs(
             order = np.argsort(v, kind="stable")
             sv = v[order]
             keys = sv >> shift
+            if direct:  # bucket start and size indexed by the key itself: O(1) per probe
+                ucnt = np.bincount(keys.astype(np.int64), minlength=1 << key_bits)
+                tables.append((v, order, sv, None, np.cumsum(ucnt) - ucnt, ucnt))
+                continue
             ustart = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # bucket starts
             ucnt = np.diff(np.r_[ustart, n])
             tables.append((v, order, sv, keys[ustart], ustart, ucnt))
@@ -329,8 +334,12 @@ def bounded_candidate_pairs(
             for mask in masks:
                 cap = bucket_cap * (exact_factor if mask == 0 else 1)
                 qk = (vq >> shift) ^ mask
-                pos = np.minimum(np.searchsorted(uk, qk), len(uk) - 1)
-                hit = uk[pos] == qk
+                if uk is None:
+                    pos = qk.astype(np.int64)
+                    hit = ucnt[pos] > 0
+                else:
+                    pos = np.minimum(np.searchsorted(uk, qk), len(uk) - 1)
+                    hit = uk[pos] == qk
                 qi, start, cnt = idx[hit], ustart[pos[hit]], ucnt[pos[hit]]
                 over = np.flatnonzero(cnt > cap)
                 if len(over):

@@ -371,3 +371,19 @@ def test_coarse_distances_are_exact_mean_rank_differences():
             for a, b in zip(ii, jj, strict=True)]
     got = coarse_distances(sig, ii, jj, batch=3)  # batches must not matter
     assert got.tolist() == want and got[3] == 0.0
+
+
+def test_bounded_index_with_wide_keys_uses_sorted_lookup_and_keeps_its_guarantee():
+    from bddoia_tools.near_dup import bounded_candidate_pairs
+
+    rng = np.random.default_rng(8)
+    h = rng.integers(0, 2**63, 300, dtype=np.int64).astype(np.uint64)
+    for k in range(0, 300, 3):  # a partner 0..5 bits away for every third hash
+        flip = sum(1 << int(b) for b in rng.choice(63, k % 6, replace=False))
+        h[k + 1] = h[k] ^ np.uint64(flip)
+    truth = _brute(h, 16)
+    # 21-bit keys (3 chunks: guaranteed within 5 bits) take the searchsorted lookup
+    i, j, _ = bounded_candidate_pairs(h, 16, key_bits=21, bucket_cap=10**6)
+    got = set(zip(i.tolist(), j.tolist(), strict=True))
+    assert got <= truth
+    assert {(k, k + 1) for k in range(0, 300, 3)} <= got
