@@ -3,7 +3,7 @@ composes core, pipelines and reports, as the commands do).
 
 synth → clean → splits → train phase 1 (EDL) → audit → train phase 2 (SP + RW) → evaluate
 both → explain (the most ambiguous test images) → report. Every stage is the library function its own command calls (no subprocesses),
-with settings sized so that ``n = 2000`` finishes on a 2-core CPU in under 10 minutes: the
+with settings sized so that ``n = 2000`` finishes on a 2-core CPU in about 3.5 minutes: the
 synthetic images are 320x180 (a quarter of the released size) and the tiny model sees 160x96.
 
 Layout under ``OUT``::
