@@ -58,7 +58,6 @@ a seed derived from ``(seed, index)``, so the output is byte-identical for any `
 from __future__ import annotations
 
 import shutil
-import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -68,7 +67,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from bddoia_tools.errors import BddoiaError, ConfigError, OutputExistsError
+from bddoia_tools.atomic import new_temp_dir, sweep_stale_temps
+from bddoia_tools.errors import BddoiaError, ConfigError, OutputError, OutputExistsError
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, LABEL_CODES, N_ACTIONS
 from bddoia_tools.oia_format import IMAGE_DIR_NAME, write_raw_split
 from bddoia_tools.outputs import check_out, install_tree, marker_path, owned_files
@@ -891,12 +891,13 @@ def generate(
     p = plan(cfg.n, cfg.seed, cfg.size, cfg.defects, cfg.noise, cfg.noise_rate,
              cfg.ambiguous_rate)
     nproc = cfg.workers or available_cpus()
+    # the dataset is built whole in a toolkit temp folder beside ``out`` (swept by the next
+    # run if this one is killed) and then installed, like the report
+    sweep_stale_temps(out.parent)
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.synth-", dir=out.parent))
-    except OSError as exc:
-        raise BddoiaError(f"{out}: cannot create the output folder ({exc.strerror}); "
-                          "check the parent folder's permissions") from exc
+        stage = new_temp_dir(out)
+    except OutputError as exc:
+        raise BddoiaError(f"cannot create the output folder: {exc}") from exc
     try:
         data_dir = stage / IMAGE_DIR_NAME
         data_dir.mkdir()

@@ -84,3 +84,17 @@ def test_clean_and_splits_rerun_sweep_their_folders(tmp_path):
     assert not planted[1].exists()
     assert all(p.exists() for p in kept)
 
+
+
+def test_synth_builds_in_a_toolkit_temp_and_sweeps_a_killed_runs_stage(tmp_path):
+    from bddoia_tools.synth import generate
+
+    dead = _dead_pid()
+    stage = tmp_path / f".ds.{dead}.k1{TEMP_SUFFIX}"  # what a SIGKILLed synth leaves beside OUT
+    (stage / "data").mkdir(parents=True)
+    (stage / "data" / "a.jpg").write_bytes(b"half")
+    mine = tmp_path / "mine"  # the user's folder beside OUT is left alone
+    mine.mkdir()
+    generate(tmp_path / "ds", n=20, size=(64, 36), workers=1)
+    assert not stage.exists() and mine.is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "mine"]  # no stage left
