@@ -123,6 +123,23 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
     return y[np.r_[True, y[1:] != y[:-1]]] if len(y) else y
 
 
+def rank_in_runs(keys: np.ndarray) -> np.ndarray:
+    """0, 1, 2, ... within each run of equal values of a sorted array (its place in its group)."""
+    n = len(keys)
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # start of each run
+    return np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
+
+
+def _bucket_pairs(queries: np.ndarray, start: np.ndarray, cnt: np.ndarray,
+                  order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (query, entry) of bucket reads: query ``q[i]`` reads ``order[start[i] :
+    start[i] + cnt[i]]``; flattened without a Python loop."""
+    tot = int(cnt.sum())
+    qi = np.repeat(queries, cnt)
+    first = np.repeat(start - (np.cumsum(cnt) - cnt), cnt)
+    return qi, order[first + np.arange(tot, dtype=np.int64)]
+
+
 def _masks(bits: int, k: int) -> np.ndarray:
     """All ``bits``-bit masks with at most ``k`` bits set (uint64)."""
     out = [0]
@@ -196,13 +213,9 @@ def candidate_pairs(
             for mask in masks:
                 q = kq ^ mask
                 cnt = counts[q]
-                tot = int(cnt.sum())
-                if tot == 0:
+                if not cnt.any():
                     continue
-                qi = np.repeat(idx, cnt)
-                # positions starts[q_i] .. starts[q_i] + cnt_i - 1 for each query i, flattened
-                first = np.repeat(starts[q] - (np.cumsum(cnt) - cnt), cnt)
-                qj = order[first + np.arange(tot, dtype=np.int64)]
+                qi, qj = _bucket_pairs(idx, starts[q], cnt, order)
                 # capped: both directions (each image ranks all its partners); else i < j once
                 keep = qi != qj if capped else qi < qj
                 qi, qj = qi[keep], qj[keep]
@@ -215,10 +228,7 @@ def candidate_pairs(
             qi, qj = code // n, code % n
             dist = hamming(h[qi], h[qj])
             order_q = np.lexsort((qj, dist, qi))  # per query: closest first, ties by index
-            qs = qi[order_q]
-            run = np.flatnonzero(np.r_[True, qs[1:] != qs[:-1]])
-            rank = np.arange(len(qs)) - np.repeat(run, np.diff(np.r_[run, len(qs)]))
-            sel = order_q[rank < max_per_image]
+            sel = order_q[rank_in_runs(qi[order_q]) < max_per_image]
             a, b = qi[sel], qj[sel]
             code = np.minimum(a, b) * n + np.maximum(a, b)
         found.append(code)
@@ -348,12 +358,9 @@ def bounded_candidate_pairs(
                     s0, c0 = start[over], cnt[over]
                     start[over] = np.clip(at - cap // 2, s0, s0 + c0 - cap)
                     cnt[over] = cap
-                tot = int(cnt.sum())
-                if tot == 0:
+                if not cnt.any():
                     continue
-                rep_i = np.repeat(qi, cnt)
-                first = np.repeat(start - (np.cumsum(cnt) - cnt), cnt)
-                rep_j = order[first + np.arange(tot, dtype=np.int64)]
+                rep_i, rep_j = _bucket_pairs(qi, start, cnt, order)
                 keep = rep_i != rep_j
                 rep_i, rep_j = rep_i[keep], rep_j[keep]
                 dist = hamming(h[rep_i], h[rep_j])
@@ -365,9 +372,8 @@ def bounded_candidate_pairs(
         code = unique_ints(np.concatenate(part))  # read by several tables/probes
         q, p = code >> pack_q, code & ((1 << pack_d) - 1)
         if max_per_image > 0:  # each query keeps its closest partners (distance, then index)
-            run = np.flatnonzero(np.r_[True, q[1:] != q[:-1]])
-            rank = np.arange(len(q)) - np.repeat(run, np.diff(np.r_[run, len(q)]))
-            q, p = q[rank < max_per_image], p[rank < max_per_image]
+            top = rank_in_runs(q) < max_per_image
+            q, p = q[top], p[top]
         found.append(np.minimum(q, p) * n + np.maximum(q, p))
     if not found:
         return empty, empty, empty
@@ -649,8 +655,7 @@ def cap_per_image(ii: np.ndarray, jj: np.ndarray, key: np.ndarray, k: int) -> np
     else:
         order = np.lexsort((pid, rk2, ends))
         e, p = ends[order], pid[order]
-    first = np.flatnonzero(np.r_[True, e[1:] != e[:-1]])  # start of each endpoint's run
-    rank = np.arange(2 * m) - np.repeat(first, np.diff(np.r_[first, 2 * m]))
+    rank = rank_in_runs(e)  # place in its endpoint's run
     keep = np.zeros(m, dtype=bool)
     keep[p[rank < k]] = True
     return keep
