@@ -510,8 +510,7 @@ def audit_folds(audit_dir: str | Path, file_names: Sequence[str]) -> np.ndarray 
     if tr.empty or tr["fold"].isna().all():
         return None
     fold_of = dict(zip(tr["file_name"].astype(str), tr["fold"], strict=True))
-    missing = [f for f in file_names if str(f) not in fold_of or fold_of[str(f)] is None
-               or (isinstance(fold_of[str(f)], float) and np.isnan(fold_of[str(f)]))]
+    missing = [f for f in file_names if pd.isna(fold_of.get(str(f)))]  # absent, None or NaN
     if missing:
         raise ConfigError(f"{d}: the audit scored train out of fold but has no fold for "
                           f"{len(missing)} train image(s) (e.g. {missing[0]}); audit every shard "
