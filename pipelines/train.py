@@ -333,14 +333,9 @@ def _fold_refit(cfg: TrainConfig, init_ckpt: dict, model, mcfg, train_d, base_sr
     init_tc = init_ckpt["train_config"]
     phase1 = CF.FitConfig.from_train_config(init_tc, epochs=int(init_ckpt["epoch"]) + 1,
                                             device=cfg.device)
-    phase2 = CF.FitConfig(epochs=1, batch_size=cfg.batch_size, lr=cfg.lr,
-                          weight_decay=cfg.weight_decay, lr_step=cfg.lr_step,
-                          lr_gamma=cfg.lr_gamma, loss=cfg.loss,
-                          kl_anneal_epochs=cfg.kl_anneal_epochs, kl_scale=cfg.kl_scale,
-                          kl_offset=int(init_ckpt["epoch"]) + 1,
-                          loss_reduction=cfg.loss_reduction, pos_weight=cfg.pos_weight,
-                          action_pos_weight=tuple(cfg.action_pos_weight),
-                          seed=cfg.seed, device=cfg.device)
+    # this run's own (resolved) settings; the KL annealing continues where --init stopped
+    phase2 = replace(CF.FitConfig.from_train_config(cfg.to_dict(), epochs=1, device=cfg.device),
+                     kl_offset=int(init_ckpt["epoch"]) + 1)
     ext_state = {k: v.detach().clone() for k, v in model.extractor.state_dict().items()}
     fold_cfg = replace(mcfg, separate_selectors=False)  # phase 1's architecture
     seed1 = int(init_tc.get("seed", 0))
