@@ -36,8 +36,8 @@ def confident_contradiction(y: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
                             scope_idx: list[int], level: float,
                             dyn_confidence: np.ndarray | None = None,
                             dynamics_weight: float = 0.0) -> np.ndarray:
-    """``(N, L)`` bool, any over a row = the image's flag: the model confidently contradicts the annotation of some label that RW's
-    rule reads — a label of ``scope_idx`` (the audit's scope, the labels of ``wrong`` and
+    """``(N, L)`` bool: where the model confidently contradicts an annotation that RW's rule
+    reads (an image is flagged when any of its labels is) — a label of ``scope_idx`` (the audit's scope, the labels of ``wrong`` and
     ``u_score``) whose mislabel score m (the ``likely_mislabeled`` kind's per-label m: the Beta
     mass on the other side of 1/2 from the annotation, blended with training dynamics where
     recorded; :func:`pipelines.noise_scores.mislabel_label_scores`) is at least ``level``.
@@ -50,7 +50,7 @@ def confident_contradiction(y: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
     m = mislabel_label_scores(np.asarray(y), np.asarray(alpha), np.asarray(beta),
                               dyn_confidence, dynamics_weight)
     in_scope = np.zeros(m.shape[-1], dtype=bool)
-    in_scope[list(scope_idx)] = True
+    in_scope[scope_idx] = True
     return (m >= level) & in_scope
 
 
