@@ -122,6 +122,23 @@ def run_cleanvision(folder: Path, workers: int) -> list[list[str]]:
 RUNNERS = {"bddoia": run_bddoia, "imagededup": run_imagededup, "cleanvision": run_cleanvision}
 
 
+def imagededup_sweep(folder: Path, truth: dict, thresholds: list[int], workers: int) -> None:
+    """imagededup PHash at each ``max_distance_threshold`` (its one documented knob; default 10)
+    on one encoding: recall and hard-negative false flags per threshold, so the comparison can
+    use the peer at its best setting for this folder (chosen here with the truth: generous to it)."""
+    from imagededup.methods import PHash
+
+    ph = PHash(verbose=False)
+    enc = ph.encode_images(image_dir=str(folder), num_enc_workers=workers)
+    print(f"\nimagededup PHash by max_distance_threshold ({len(enc)} images encoded once)")
+    print(f"{'threshold':>9s} {'exact rec':>9s} {'near rec':>9s} {'hard-neg FP':>11s}")
+    for t in thresholds:
+        dups = ph.find_duplicates(encoding_map=enc, max_distance_threshold=t,
+                                  num_dist_workers=workers)
+        q = score(truth, [[a, b] for a, bs in dups.items() for b in bs])
+        print(f"{t:9d} {q['exact_recall']:9.3f} {q['near_recall']:9.3f} {q['hard_false']:11.3f}")
+
+
 def _child(tool: str, folder: Path, workers: int, out: Path) -> None:
     t0 = time.perf_counter()
     pairs = RUNNERS[tool](folder, workers)
@@ -332,6 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--command", action="store_true",
                     help="time the whole `bddoia clean` command (fresh process, annotations "
                     "written for the folder) against imagededup PHash (and --baseline-src)")
+    ap.add_argument("--imagededup-thresholds", default=None, metavar="T,T,...",
+                    help="only print imagededup PHash's recall and false flags at each "
+                    "max_distance_threshold (e.g. 0,2,4,6,8,10,12,16)")
     ap.add_argument("--child", choices=TOOLS, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -357,6 +377,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"folder {folder}: {n} images {truth['size'][0]}x{truth['size'][1]}; "
           f"{len(truth['exact'])} exact pairs, {len(truth['near'])} near pairs, "
           f"{len(truth['hard'])} hard negatives; {args.workers} workers on {os.cpu_count()} cores")
+    if args.imagededup_thresholds:
+        imagededup_sweep(folder, truth, [int(t) for t in args.imagededup_thresholds.split(",")],
+                         args.workers)
+        return 0
     if args.command:
         return _main_command(args, folder, n)
     tools = args.tools.split(",")
