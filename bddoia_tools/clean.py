@@ -52,6 +52,8 @@ from bddoia_tools.schema import (
 if TYPE_CHECKING:
     import pandas as pd
     import pyarrow as pa
+
+    from bddoia_tools.probe_cache import ProbeCache
 else:
 
     class _LazyModule:
@@ -131,7 +133,8 @@ def __getattr__(name: str) -> Any:  # MANIFEST_SCHEMA / DUPLICATES_SCHEMA, built
 class CleanConfig:
     """Everything that decides ``clean``'s output (stored in the manifest's metadata).
 
-    ``workers`` only changes speed, never the output, so it is not stored.
+    ``workers`` and the re-run cache (``cache``, ``cache_dir``) only change speed, never the
+    output, so they are not stored.
     """
 
     root: Path | None
@@ -149,6 +152,18 @@ class CleanConfig:
     max_bytes: int = DEFAULT_MAX_BYTES
     label_map: Path | None = None
     workers: int = 0
+    #: Reuse and rewrite the re-run cache (:mod:`bddoia_tools.probe_cache`).
+    cache: bool = True
+    #: Its folder; None = ``OUT/.bddoia-cache``.
+    cache_dir: Path | None = None
+
+    def cache_file(self, out: Path) -> Path | None:
+        """The re-run cache file of a run writing into ``out`` (None without a cache)."""
+        from bddoia_tools.probe_cache import CACHE_DIR, CACHE_FILE
+
+        if not self.cache:
+            return None
+        return Path(self.cache_dir or Path(out) / CACHE_DIR) / CACHE_FILE
 
     def stored(self, ds: Dataset) -> dict[str, Any]:
         """The JSON-able config written into every output (absolute paths, no ``workers``)."""
@@ -356,14 +371,15 @@ def clean(
     t0 = time.perf_counter()
     # the image workers start first: they import OpenCV while this process loads pandas,
     # checks the outputs and reads the annotations
-    with probe_pool(cfg.workers) as pool:
+    cache = cfg.cache_file(Path(out))
+    with probe_pool(cfg.workers, cache, cfg.max_pixels) as pool:
         return _clean(cfg, Path(out), force, show_progress, log, pool, t0)
 
 
 #: Stages of ``clean --timings`` in pipeline order. read/hash/decode run in the image workers:
 #: their wall time is the probing wall time split in proportion to the workers' own seconds.
 STAGES = ("startup", "annotations", "read", "hash", "decode", "candidates", "prefilter",
-          "verify", "rules", "write")
+          "verify", "rules", "write", "cache")
 
 
 def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
@@ -405,8 +421,9 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
     probes: list[ImageProbe | None] = [None] * len(paths)
     # the workers start reading (read-only) now; pandas/pyarrow load and the outputs are checked
     # meanwhile. Nothing is written before the check and the lock.
+    cache_path = cfg.cache_file(out)
     it = probe_files([paths[i] for i in order], workers=cfg.workers, max_pixels=cfg.max_pixels,
-                     max_bytes=cfg.max_bytes, pool=pool)
+                     max_bytes=cfg.max_bytes, pool=pool, cache=cache_path)
     tick("annotations")
     from bddoia_tools.tables import (
         ensure_writable,
@@ -435,6 +452,8 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
         for k, v in own.items():
             timings[k] = t_probe * v / (sum(own.values()) or 1.0)
         last[0] += t_probe
+        cache = _fill_from_cache(cache_path, paths, probes, cfg, say)
+        tick("cache")
         warnings = {os.path.relpath(paths[i], img_dir): probes[i].warnings  # type: ignore[union-attr]
                     for i in range(len(paths)) if probes[i].warnings}  # type: ignore[union-attr]
 
@@ -458,7 +477,7 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
 
         # --- duplicates among decodable files
         file_pairs, pixel_hash = _find_file_duplicates(paths, probes, cfg.near, say, cfg.workers,
-                                                       timings, pool)
+                                                       timings, pool, cache)
         last[0] = time.perf_counter()
         groups, pairs = _group_records(recs, file_of, probes, file_pairs)
         dup_group = _resolve_groups(recs, file_of, probes, pixel_hash, groups, label_map)
@@ -507,7 +526,10 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
         write_parquet(out / DUPLICATES_FILE, duplicates, meta, _schemas()["duplicates"])
         write_json_atomic(out / REPORT_FILE, {"provenance": meta, **report})
         commit_outputs(out, MARKER, names)
-    tick("write")
+        tick("write")
+        if cache is not None and cache_path is not None:
+            _save_cache(cache_path, probes, cache, cfg, say)
+    tick("cache")
     return CleanResult(
         manifest=manifest,
         duplicates=duplicates,
@@ -534,6 +556,7 @@ def _find_file_duplicates(
     workers: int = 0,
     timings: dict[str, float] | None = None,
     pool: Any = None,
+    cache: ProbeCache | None = None,
 ) -> tuple[list[tuple[int, int, str, float]], dict[int, str]]:
     """File-level duplicate edges ``(f1, f2, kind, distance)`` and the pixel hashes computed.
 
@@ -543,6 +566,9 @@ def _find_file_duplicates(
     byte-identical: equal pixels give equal reduced decodes, so no other file can share its
     pixels. Equal pixel hashes turn a near edge into ``exact_pixels``. (A JPEG and a PNG of the
     same pixels decode to slightly different reduced images; they are reported as ``near``.)
+
+    ``cache``: scores and pixel hashes of an earlier run, keyed by sha256, are reused; this run's
+    are put into it (``cache.scores`` and ``cache.pixel_hashes`` then hold this run's only).
     """
     from bddoia_tools.imaging import pixel_hash_file
 
@@ -577,10 +603,21 @@ def _find_file_duplicates(
     tick("prefilter")
     say(f"  {len(ii):,} of {n_cand:,} pass the coarse rank test (at most "
         f"{near_cfg.max_verify_per_image} per image) and are verified on thumbnails")
+    zoom = cd <= near_cfg.zoom_coarse_max
+    sha = [probes[i].sha256 for i in reps]  # type: ignore[union-attr]
+    keys = [(sha[a], sha[b], bool(z)) for a, b, z in zip(ii.tolist(), jj.tolist(), zoom.tolist(),
+                                                          strict=True)]
+    old = cache.scores if cache is not None else {}
+    todo = np.array([k not in old for k in keys], dtype=bool)
+    scores = np.array([old.get(k, np.nan) for k in keys], dtype=np.float64)
     # stop_below: a pair is decided as soon as one alignment passes the threshold
-    scores = verify_pairs(thumbs, ii, jj, near_cfg, workers=workers,
-                          stop_below=near_cfg.block_threshold, zoom=cd <= near_cfg.zoom_coarse_max,
-                          pool=pool)
+    scores[todo] = verify_pairs(thumbs, ii[todo], jj[todo], near_cfg, workers=workers,
+                                stop_below=near_cfg.block_threshold, zoom=zoom[todo], pool=pool)
+    if cache is not None:
+        if len(keys) - int(todo.sum()):
+            say(f"  {len(keys) - int(todo.sum()):,} of {len(keys):,} pair scores from the re-run "
+                "cache")
+        cache.scores = dict(zip(keys, scores.tolist(), strict=True))
     near = [(reps[a], reps[b], float(d))
             for a, b, d, s in zip(ii.tolist(), jj.tolist(), dd.tolist(), scores.tolist(), strict=True)
             if s <= near_cfg.block_threshold]
@@ -589,8 +626,9 @@ def _find_file_duplicates(
     # pairs need the (full-decode) pixel hash
     same_thumb = [(fa, fb) for fa, fb, _ in near if probes[fa].thumb == probes[fb].thumb]  # type: ignore[union-attr]
     need = sorted({f for pair in same_thumb for f in pair}, key=lambda i: paths[i])
+    old_px = cache.pixel_hashes if cache is not None else {}
     for f in need:
-        h = pixel_hash_file(paths[f])
+        h = old_px.get(probes[f].sha256) or pixel_hash_file(paths[f])  # type: ignore[union-attr,arg-type]
         if h is not None:
             pixel_hash[f] = h
             for m in by_sha[probes[f].sha256][1:]:  # type: ignore[union-attr,index]
@@ -598,8 +636,46 @@ def _find_file_duplicates(
     for fa, fb, d in near:
         same_px = fa in pixel_hash and pixel_hash.get(fa) == pixel_hash.get(fb)
         edges.append((fa, fb, KIND_PIXELS, 0.0) if same_px else (fa, fb, KIND_NEAR, d))
+    if cache is not None:
+        cache.pixel_hashes = {probes[f].sha256: h for f, h in pixel_hash.items()}  # type: ignore[union-attr,misc]
     tick("verify")
     return edges, pixel_hash
+
+
+def _fill_from_cache(path: Path | None, paths: list[str], probes: list[ImageProbe | None],
+                     cfg: CleanConfig, say: Callable[[str], None]) -> ProbeCache | None:
+    """Complete the probes the image workers found in the re-run cache (re-probing any this
+    process cannot fill, e.g. a cache replaced meanwhile); None when the cache is off."""
+    from bddoia_tools.imaging import probe_file
+    from bddoia_tools.probe_cache import ProbeCache
+
+    if path is None:
+        return None
+    cache = ProbeCache.load(path, cfg.max_pixels, cfg.near, len(paths))
+    if cache.note:
+        say(f"  note: {cache.note}")
+    hits = 0
+    for k, p in enumerate(probes):
+        if p is None or not p.cached:
+            continue
+        if cache.fill(p):
+            hits += 1
+        else:
+            probes[k] = probe_file(paths[k], cfg.max_pixels, cfg.max_bytes)
+    if hits:
+        say(f"Re-run cache: {hits:,} of {len(probes):,} images not decoded again ({path})")
+    return cache
+
+
+def _save_cache(path: Path, probes: list[ImageProbe | None], cache: ProbeCache, cfg: CleanConfig, say: Callable[[str], None]) -> None:
+    """Write this run's entries; a failure is a note (the outputs are already complete)."""
+    from bddoia_tools.errors import BddoiaError
+    from bddoia_tools.probe_cache import save
+
+    try:
+        save(path, probes, cache.pixel_hashes, cache.scores, cfg.max_pixels, cfg.near)
+    except BddoiaError as exc:
+        say(f"  note: the re-run cache was not written ({exc}); the outputs are complete")
 
 
 def find_image_duplicates(

@@ -93,6 +93,9 @@ class ImageProbe:
     t_read: float = 0.0
     t_hash: float = 0.0
     t_decode: float = 0.0
+    #: True when the bytes' sha256 is in the re-run cache (:mod:`bddoia_tools.probe_cache`):
+    #: nothing was decoded, and format, size, pHash and thumbnail are still to be filled in.
+    cached: bool = False
 
     def thumb_array(self) -> np.ndarray | None:
         if self.thumb is None:
@@ -390,12 +393,14 @@ def _reduced_flag(width: int | None, height: int | None = None) -> tuple[int, in
     return cv2.IMREAD_GRAYSCALE, 1
 
 
-def probe_bytes(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageProbe:
+def probe_bytes(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS,
+                known: frozenset[bytes] = frozenset()) -> ImageProbe:
     """Probe one image held in memory (pure apart from the decoder-warning capture).
 
     Only formats whose header states the size (:data:`PARSED_FORMATS`) reach the decoder, and
     only when that size is at most ``max_pixels``. Never raises for bad data: problems become
-    ``error``/``detail``.
+    ``error``/``detail``. A sha256 in ``known`` (the re-run cache's) is returned ``cached``,
+    undecoded.
     """
     import cv2
 
@@ -403,6 +408,9 @@ def probe_bytes(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageProbe
     out = ImageProbe(n_bytes=len(data), sha256=hashlib.sha256(data).hexdigest())
     t1 = time.perf_counter()
     out.t_hash = t1 - t0
+    if known and out.sha256.encode("ascii") in known:
+        out.cached = True
+        return out
     if not data:
         out.error, out.detail = CORRUPT, "file is empty (0 bytes)"
         return out
@@ -533,16 +541,17 @@ def read_capped(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> bytes:
 
 
 def probe_file(path: str | Path, max_pixels: int = DEFAULT_MAX_PIXELS,
-               max_bytes: int = DEFAULT_MAX_BYTES) -> ImageProbe:
+               max_bytes: int = DEFAULT_MAX_BYTES,
+               known: frozenset[bytes] = frozenset()) -> ImageProbe:
     """Read ``path`` once (:func:`read_capped`) and probe it; a missing, unreadable, special or
-    over-large file becomes an ``error``."""
+    over-large file becomes an ``error``. ``known``: as for :func:`probe_bytes`."""
     t0 = time.perf_counter()
     try:
         data = read_capped(path, max_bytes)
     except _Refused as r:
         return ImageProbe(error=r.code, detail=r.detail, t_read=time.perf_counter() - t0)
     t_read = time.perf_counter() - t0
-    out = probe_bytes(data, max_pixels)
+    out = probe_bytes(data, max_pixels, known)
     out.t_read = t_read
     return out
 
@@ -569,26 +578,43 @@ def pixel_hash_file(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> str
 # ----------------------------------------------------------------------------- many files
 
 
-def _worker_init() -> None:
+#: sha256s (hex, ASCII) of the re-run cache this process's image worker skips decoding.
+_KNOWN: frozenset[bytes] = frozenset()
+
+
+def _load_known(cache: str | None, max_pixels: int) -> frozenset[bytes]:
+    if cache is None:
+        return frozenset()
+    from bddoia_tools.probe_cache import known_shas
+
+    return known_shas(cache, max_pixels)
+
+
+def _worker_init(cache: str | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
+    global _KNOWN
     _capture(per_call=False)
     import cv2
 
     cv2.setNumThreads(1)
+    _KNOWN = _load_known(cache, max_pixels)
 
 
 def _probe_task(args: tuple[str, int, int]) -> ImageProbe:
-    return probe_file(*args)
+    return probe_file(*args, known=_KNOWN)
 
 
 @contextlib.contextmanager
-def probe_pool(workers: int = 0) -> Iterator[Any]:
+def probe_pool(workers: int = 0, cache: str | Path | None = None,
+               max_pixels: int = DEFAULT_MAX_PIXELS) -> Iterator[Any]:
     """A process pool for :func:`probe_files` (None for ``workers=1``), started now: its workers
-    import OpenCV while the caller still reads annotations and loads its own modules."""
+    import OpenCV (and read the re-run ``cache``'s digests, if any, valid for ``max_pixels``)
+    while the caller still reads annotations and loads its own modules."""
     n = workers or available_cpus()
     if n <= 1:
         yield None
         return
-    with pool_context().Pool(n, initializer=_worker_init) as pool:
+    with pool_context().Pool(n, initializer=_worker_init,
+                             initargs=(None if cache is None else str(cache), max_pixels)) as pool:
         yield pool
 
 
@@ -599,23 +625,28 @@ def probe_files(
     chunksize: int = 16,
     max_bytes: int = DEFAULT_MAX_BYTES,
     pool: Any = None,
+    cache: str | Path | None = None,
 ) -> Iterator[ImageProbe]:
     """Probe ``paths`` in order, streaming results; ``workers=0`` uses every core.
 
     ``workers=1`` (or a single path) runs in this process; ``pool`` (from :func:`probe_pool`)
-    reuses already started workers, which begin at once (before the first result is asked for).
+    reuses already started workers, which begin at once (before the first result is asked for)
+    and were given their ``cache`` when they started. ``cache``: a re-run cache file
+    (:mod:`bddoia_tools.probe_cache`) whose images come back ``cached``, undecoded.
     """
     n = workers or available_cpus()
     tasks = [(str(p), max_pixels, max_bytes) for p in paths]
     if pool is not None and len(tasks) > 1:
         return pool.imap(_probe_task, tasks, chunksize=chunksize)
-    return _probe_iter(tasks, n, chunksize)
+    return _probe_iter(tasks, n, chunksize, None if cache is None else str(cache), max_pixels)
 
 
-def _probe_iter(tasks: list[tuple[str, int, int]], n: int, chunksize: int) -> Iterator[ImageProbe]:
+def _probe_iter(tasks: list[tuple[str, int, int]], n: int, chunksize: int, cache: str | None,
+                max_pixels: int) -> Iterator[ImageProbe]:
     if n <= 1 or len(tasks) <= 1:
+        known = _load_known(cache, max_pixels)
         for t in tasks:
-            yield _probe_task(t)
+            yield probe_file(*t, known=known)
         return
-    with probe_pool(n) as own:
+    with probe_pool(n, cache, max_pixels) as own:
         yield from own.imap(_probe_task, tasks, chunksize=chunksize)

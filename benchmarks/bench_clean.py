@@ -254,15 +254,21 @@ def command_root(folder: Path, work: Path, seed: int = 0) -> Path:
     return root
 
 
-def measure_command(root: Path, out: Path, workers: int, src: Path | None) -> dict:
+def measure_command(root: Path, out: Path, workers: int, src: Path | None,
+                    cache: bool = False) -> dict:
     """``bddoia clean ROOT --out OUT --timings`` as a user runs it (a fresh interpreter), from
-    this checkout or from ``src``; wall seconds of the whole process and its --timings lines."""
+    this checkout or from ``src``; wall seconds of the whole process and its --timings lines.
+
+    ``cache``: let the run use (and write) its re-run cache in ``OUT``; off (``--no-cache``)
+    for this checkout otherwise, so every timed run decodes every image."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(src) if src else str(Path(__file__).resolve().parents[1])
     args = [sys.executable, "-m", "bddoia_tools", "clean", str(root), "--out", str(out),
             "--workers", str(workers), "--force", "--expected-size", "any"]
     if src is None:
         args.append("--timings")
+        if not cache:
+            args.append("--no-cache")
     t0 = time.perf_counter()
     res = subprocess.run(args, capture_output=True, text=True, env=env)
     dt = time.perf_counter() - t0
@@ -349,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="only print the threshold calibration on N fresh base scenes")
     ap.add_argument("--command", action="store_true",
                     help="time the whole `bddoia clean` command (fresh process, annotations "
-                    "written for the folder) against imagededup PHash (and --baseline-src)")
+                    "written for the folder), a re-run on the same images (its cache filled by an untimed "
+                    "run), imagededup PHash if in --tools, and --baseline-src")
     ap.add_argument("--imagededup-thresholds", default=None, metavar="T,T,...",
                     help="only print imagededup PHash's recall and false flags at each "
                     "max_distance_threshold (e.g. 0,2,4,6,8,10,12,16)")
@@ -440,17 +447,28 @@ def _main_command(args: argparse.Namespace, folder: Path, n: int) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_clean_cmd_"))
     root = command_root(folder, work, args.seed)
     rows: dict[str, list[float]] = defaultdict(list)
-    last_timings = ""
+    timings: dict[str, str] = {}
+    # "bddoia re-run": the same command again on an output folder whose re-run cache an earlier
+    # (untimed) run filled; the images are unchanged, so every probe and score comes from it
+    rerun_out = work / "out_rerun"
+    first = measure_command(root, rerun_out, args.workers, None, cache=True)
+    if "error" in first:
+        print(f"bddoia re-run: the filling run failed: {first['error']}")
     for rep in range(args.repeat):
-        order = ["bddoia", "imagededup"] + (["bddoia@base"] if args.baseline_src else [])
+        order = ["bddoia", "bddoia re-run"] + (
+            ["imagededup"] if "imagededup" in args.tools.split(",") else []) + (
+            ["bddoia@base"] if args.baseline_src else [])
         order = order[rep % len(order):] + order[: rep % len(order)]
         for tool in order:
             if tool == "imagededup":
                 r = measure("imagededup", folder, args.workers)
+            elif tool == "bddoia re-run":
+                r = measure_command(root, rerun_out, args.workers, None, cache=True)
             else:
                 src = args.baseline_src if tool == "bddoia@base" else None
                 r = measure_command(root, work / f"out_{tool}", args.workers, src)
-                last_timings = r.get("timings") or last_timings
+            if r.get("timings"):
+                timings[tool] = r["timings"]
             if "error" in r:
                 print(f"{tool}: failed: {r['error']}")
                 continue
@@ -465,7 +483,11 @@ def _main_command(args: argparse.Namespace, folder: Path, n: int) -> int:
     for other in ("imagededup", "bddoia@base"):
         if "bddoia" in med and other in med:
             print(f"bddoia clean is {med[other] / med['bddoia']:.2f}x {other} (medians, same run)")
-    print(last_timings)
+    if "bddoia" in med and "bddoia re-run" in med:
+        print(f"a re-run on unchanged images is {med['bddoia'] / med['bddoia re-run']:.2f}x "
+              "faster than a first run (medians, same run)")
+    for tool, text in timings.items():
+        print(f"\n{tool}: {text}")
     return 0
 
 

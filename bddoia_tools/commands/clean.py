@@ -65,19 +65,27 @@ def _size(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, 
               "read (corrupt_image).")
 @click.option("--timings", is_flag=True, help="Print each stage's wall seconds and share of "
               "the run (startup, annotations, read, hash, decode, candidates, prefilter, "
-              "verify, rules, write).")
+              "verify, rules, write, cache).")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder of the re-run cache (probes and pair scores keyed by sha256, ~5 KB "
+              "per image) [default: OUT/.bddoia-cache]. Share one between output folders to "
+              "reuse it across them (ignored with --no-cache).")
+@click.option("--no-cache", is_flag=True, help="Neither read nor write the re-run cache "
+              "(every image decoded again).")
 @workers_option
 @label_map_option
 @force_option
 def clean(root: Path, out: Path, images_dir: Path | None, annotations_dir: Path | None,
           expected_size: tuple[int, int] | None, near_threshold: float, hamming_radius: int,
           rule_confidence: float, rule_support: int, max_pixels: int, max_bytes: int,
-          timings: bool, workers: int, label_map: Path | None, force: bool) -> None:
+          timings: bool, cache_dir: Path | None, no_cache: bool, workers: int,
+          label_map: Path | None, force: bool) -> None:
     """Check a BDD-OIA copy: duplicates, leaks, broken images, invalid or conflicting labels.
 
     Writes OUT/manifest.parquet (one row per record of any annotation file, with its issue
     codes and keep flag), OUT/duplicates.parquet (duplicate pairs) and OUT/clean_report.json.
-    Source files are only read, never changed.
+    Source files are only read, never changed. A re-run reuses what the last one decoded
+    (OUT/.bddoia-cache, keyed by each file's sha256; the outputs are the same with --no-cache).
 
     \b
     Example:
@@ -95,6 +103,8 @@ def clean(root: Path, out: Path, images_dir: Path | None, annotations_dir: Path 
         max_bytes=max_bytes,
         label_map=label_map,
         workers=workers,
+        cache=not no_cache,
+        cache_dir=cache_dir,
     )
     res = run_clean(cfg, out, force=force, log=echo_err)
     result(format_summary(res))

@@ -1,0 +1,211 @@
+"""What a re-run of ``clean`` can reuse: a content-addressed cache of probes and pair scores.
+
+A curator runs ``clean`` again and again on (almost) the same images: after fixing annotations,
+after changing a threshold, after adding a batch. Everything ``clean`` computes from an image
+depends on its bytes alone, so the cache is keyed by the file's sha256 — which every run
+computes anyway, so a changed, renamed or moved file can never be served a stale entry:
+
+- per sha256, the probe of an image that decoded *without* an error or a decoder warning: format,
+  width, height, pHash and thumbnail (the reduced decode is what a run spends most of its time
+  on); failures are probed again every run (they are few and their messages stay fresh);
+- per sha256, the full-resolution pixel hash, where a run computed one;
+- per ordered pair of sha256s and zoom flag, the verification score of the thumbnails.
+
+Entries are only valid for the settings that produced them: the file's ``meta`` holds a
+fingerprint (cache format, OpenCV version, thumbnail and hash sizes, ``--max-pixels``; for the
+scores also the near-duplicate settings). A cache whose fingerprint differs, that cannot be read,
+or whose arrays do not fit together is ignored as a whole (the run says so and rewrites it).
+
+The file (``OUT/.bddoia-cache/clean.npz`` unless ``--cache-dir`` says otherwise) holds the
+entries of the latest run only, so it does not grow beyond one run's images (≈ 5.3 KB each).
+It is written atomically after the outputs; it is read with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bddoia_tools.imaging import (
+    HASH_BITS_SIDE,
+    HASH_SIZE,
+    REDUCED_MIN_WIDTH,
+    THUMB_SIZE,
+    ImageProbe,
+)
+
+#: Folder inside OUT for caches, and the file of ``clean``'s.
+CACHE_DIR = ".bddoia-cache"
+CACHE_FILE = "clean.npz"
+#: Bumped whenever what is stored, or how a probe or a score is computed, changes.
+FORMAT = 1
+
+_HEX = "S64"
+#: An upper bound of one image's entries in the file (thumbnail, digests, a few pair scores).
+_MAX_ENTRY_BYTES = 16 * 1024  # sha256 hex digests as fixed-width ASCII (no trailing-NUL trouble of raw digests)
+
+
+def probe_fingerprint(max_pixels: int) -> dict[str, Any]:
+    """What a cached probe depends on besides the bytes (imports OpenCV)."""
+    import cv2
+
+    return {"format": FORMAT, "opencv": cv2.__version__, "thumb": list(THUMB_SIZE),
+            "hash_size": HASH_SIZE, "hash_bits": HASH_BITS_SIDE,
+            "reduced_min_width": REDUCED_MIN_WIDTH, "max_pixels": int(max_pixels)}
+
+
+def score_fingerprint(near: Any) -> dict[str, Any]:
+    """What a cached pair score depends on besides the two thumbnails."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(near).items()}
+
+
+def read_meta(path: Path) -> dict[str, Any] | None:
+    """The cache's ``meta`` (None when there is no readable cache at ``path``)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["meta"][()]))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, json.JSONDecodeError):
+        return None
+
+
+def known_shas(path: str | Path, max_pixels: int) -> frozenset[bytes]:
+    """sha256 hex digests (ASCII bytes) whose probe the cache at ``path`` holds, or an empty set
+    when there is no usable cache for this ``max_pixels`` (what an image worker skips)."""
+    meta = read_meta(Path(path))
+    if meta is None or meta.get("probe") != probe_fingerprint(max_pixels):
+        return frozenset()
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            sha = z["sha"]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
+        return frozenset()
+    return frozenset(sha.tolist()) if sha.dtype == np.dtype(_HEX) else frozenset()
+
+
+@dataclass
+class ProbeCache:
+    """The entries of one cache file, or of none (``note`` then says why, if there was a file)."""
+
+    probes: dict[str, tuple[str, int, int, int, bytes]] = field(default_factory=dict)
+    pixel_hashes: dict[str, str] = field(default_factory=dict)
+    scores: dict[tuple[str, str, bool], float] = field(default_factory=dict)
+    note: str = ""
+
+    @classmethod
+    def load(cls, path: Path, max_pixels: int, near: Any, n_files: int | None = None) -> ProbeCache:
+        """Read ``path``; a missing file is an empty cache, an unusable one an empty cache with
+        a ``note``. Never raises for the file's content. ``n_files``: the run's number of
+        files; a cache far larger than that many entries could hold is not loaded."""
+        try:
+            size = path.stat().st_size
+        except OSError:
+            return cls()
+        if n_files is not None and size > _MAX_ENTRY_BYTES * n_files + 64 * 2**20:
+            return cls(note=f"cache {path} is {size:,} bytes, more than {n_files:,} images' "
+                            "entries can take; ignored and rewritten")
+        meta = read_meta(path)
+        if meta is None:
+            return cls(note=f"cache {path} could not be read; ignored and rewritten")
+        if meta.get("probe") != probe_fingerprint(max_pixels):
+            return cls(note=f"cache {path} was made with other settings or another OpenCV; "
+                            "ignored and rewritten")
+        try:
+            out = cls._entries(path, score_fingerprint(near) == meta.get("score"))
+        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError,
+                UnicodeDecodeError) as exc:
+            return cls(note=f"cache {path} is damaged ({type(exc).__name__}); ignored and "
+                            "rewritten")
+        return out
+
+    @classmethod
+    def _entries(cls, path: Path, scores_valid: bool) -> ProbeCache:
+        w, h = THUMB_SIZE
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        n = len(a["sha"])
+        shapes_ok = (a["sha"].dtype == np.dtype(_HEX) and a["thumb"].shape == (n, h, w)
+                     and a["thumb"].dtype == np.uint8 and a["phash"].dtype == np.uint64
+                     and all(len(a[k]) == n for k in ("fmt", "width", "height", "phash"))
+                     and len(a["pix_sha"]) == len(a["pix_hash"])
+                     and len({len(a[k]) for k in ("score_a", "score_b", "score_zoom",
+                                                  "score")}) == 1)
+        if not shapes_ok:
+            raise ValueError("arrays do not fit together")
+        out = cls()
+        for k, s in enumerate(a["sha"].tolist()):
+            out.probes[s.decode("ascii")] = (str(a["fmt"][k]), int(a["width"][k]),
+                                              int(a["height"][k]), int(a["phash"][k]),
+                                              a["thumb"][k].tobytes())
+        out.pixel_hashes = {s.decode("ascii"): v.decode("ascii")
+                            for s, v in zip(a["pix_sha"].tolist(), a["pix_hash"].tolist(),
+                                            strict=True)}
+        if scores_valid:
+            out.scores = {(sa.decode("ascii"), sb.decode("ascii"), bool(z)): float(v)
+                          for sa, sb, z, v in zip(a["score_a"].tolist(), a["score_b"].tolist(),
+                                                  a["score_zoom"].tolist(), a["score"].tolist(),
+                                                  strict=True)}
+        return out
+
+    def fill(self, probe: ImageProbe) -> bool:
+        """Complete a probe an image worker marked ``cached`` (False if this cache lacks it)."""
+        entry = self.probes.get(probe.sha256 or "")
+        if entry is None:
+            return False
+        probe.fmt, probe.width, probe.height, probe.phash, probe.thumb = entry
+        probe.cached = False
+        return True
+
+
+def cacheable(p: ImageProbe | None) -> bool:
+    """A probe worth keeping: decoded, without an error or a decoder warning."""
+    return (p is not None and p.error is None and not p.warnings and p.sha256 is not None
+            and p.phash is not None and p.thumb is not None and p.width is not None
+            and p.height is not None)
+
+
+def save(path: Path, probes: Iterable[ImageProbe | None], pixel_hashes: dict[str, str],
+         scores: dict[tuple[str, str, bool], float], max_pixels: int, near: Any) -> int:
+    """Write the cache atomically (this run's entries only); returns its size in bytes.
+
+    Raises:
+        OutputError: the OS refused the write.
+    """
+    from bddoia_tools.atomic import sweep_stale_temps, write_bytes_atomic
+
+    seen: dict[str, ImageProbe] = {}
+    for p in probes:
+        if cacheable(p):
+            seen.setdefault(p.sha256, p)  # type: ignore[union-attr,arg-type]
+    keep: Sequence[ImageProbe] = [seen[s] for s in sorted(seen)]
+    w, h = THUMB_SIZE
+    thumbs = np.frombuffer(b"".join(p.thumb for p in keep), np.uint8)  # type: ignore[misc]
+    sk = sorted(scores)
+    meta = {"probe": probe_fingerprint(max_pixels), "score": score_fingerprint(near)}
+    arrays = {
+        "meta": np.array(json.dumps(meta, sort_keys=True)),
+        "sha": np.array([p.sha256 for p in keep], dtype=_HEX),
+        "fmt": np.array([p.fmt for p in keep], dtype="U8"),
+        "width": np.array([p.width for p in keep], dtype=np.int64),
+        "height": np.array([p.height for p in keep], dtype=np.int64),
+        "phash": np.array([p.phash for p in keep], dtype=np.uint64),
+        "thumb": thumbs.reshape(len(keep), h, w),
+        "pix_sha": np.array(sorted(pixel_hashes), dtype=_HEX),
+        "pix_hash": np.array([pixel_hashes[s] for s in sorted(pixel_hashes)], dtype=_HEX),
+        "score_a": np.array([k[0] for k in sk], dtype=_HEX),
+        "score_b": np.array([k[1] for k in sk], dtype=_HEX),
+        "score_zoom": np.array([k[2] for k in sk], dtype=bool),
+        "score": np.array([scores[k] for k in sk], dtype=np.float64),
+    }
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    if path.parent.is_dir():
+        sweep_stale_temps(path.parent)  # temps of a run killed while writing the cache
+    write_bytes_atomic(path, buf.getbuffer())
+    return buf.getbuffer().nbytes
