@@ -140,7 +140,8 @@ def main() -> None:
                     help="train the tiny CNN too (default: frozen, cached features)")
     ap.add_argument("--rw-only", action="store_true",
                     help="noisy set only: phase 1 + audit per seed, the planted errors' RW weights")
-    ap.add_argument("--folds", type=int, default=0, help="--rw-only: audit out of fold (K)")
+    ap.add_argument("--folds", type=int, default=0, help="audit train images out of fold (K "
+                    "fold models) for RW and AG (the ablation), or for --rw-only")
     ap.add_argument("--mislabeled", default="down", choices=("down", "exclude"))
     ap.add_argument("--weight-mislabeled", type=float, default=0.25)
     ap.add_argument("--mislabeled-mass", type=float, default=0.9)
@@ -166,7 +167,7 @@ def main() -> None:
             boxes=a.work / name / "synth" / "boxes.parquet", epochs_phase1=a.epochs,
             lr_phase1=a.lr, epochs_phase2=a.epochs_phase2,
             lr_phase2=tuple(float(v) for v in a.lr_phase2.split(",")),
-            augment_max=a.augment_max, force=True)
+            augment_max=a.augment_max, audit_folds=a.folds, force=True)
         res = run_ablation(cfg, log=lambda m: print("  " + m, file=sys.stderr, flush=True))
         rw = mislabeled_weights(out, a.work / name / "synth", a.seeds) if name == "noisy" else []
         summ = res.table

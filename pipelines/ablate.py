@@ -95,6 +95,9 @@ class AblateConfig:
     lr_phase2: tuple[float, ...] = (1e-4,)  # several: chosen on val by the control (seed 0)
     batch_size: int = 16
     augment_max: int | None = None  # AG: most uncertain train images searched
+    #: K > 0: the audit scores train images out of fold (``bddoia audit --folds K``), so RW and
+    #: AG read scores of models that did not train on the image; 0: in-sample
+    audit_folds: int = 0
     n_bootstrap: int = 2000  # paired bootstrap resamples of test images
     torch_threads: int = 1
     force: bool = False
@@ -110,6 +113,8 @@ class AblateConfig:
             raise ConfigError("epochs must be >= 1")
         if not self.lr_phase2 or any(not (lr > 0) for lr in self.lr_phase2):
             raise ConfigError("--lr-phase2 needs one or more learning rates > 0")
+        if self.audit_folds == 1 or self.audit_folds < 0:
+            raise ConfigError("--audit-folds must be 0 (in-sample) or at least 2")
         if self.n_bootstrap < 100:
             raise ConfigError("--bootstrap must be >= 100 resamples")
         if self.head != "edl":
@@ -326,6 +331,14 @@ def _phase2(cfg: AblateConfig, seed: int, out: Path, init: str, variant: Variant
     return s, starts
 
 
+def _fold_run(train_config: dict) -> str:
+    """One whole fold model of an out-of-fold audit (``audit_folds`` with a trainable
+    backbone): a ``bddoia train`` run of the phase-1 recipe on the other folds."""
+    from pipelines.train import TrainConfig, train
+
+    return train(TrainConfig.from_mapping(train_config, "fold run")).best_checkpoint
+
+
 def _evaluate(cfg: AblateConfig, checkpoint: str) -> tuple[dict, pd.DataFrame]:
     from pipelines.evaluate import evaluate
 
@@ -389,7 +402,8 @@ def run_ablation(cfg: AblateConfig, log: Callable[[str], None] = print) -> Ablat
         ar = A.run_audit(A.AuditConfig(
             checkpoint=Path(s1.best_checkpoint), splits_dir=cfg.splits_dir, out=sd / "audit",
             splits=("train", "val"), augment=needs_ag, cache_dir=cfg.cache_dir,
-            rules=A.AuditRules(augment_max=cfg.augment_max), force=True))
+            rules=A.AuditRules(augment_max=cfg.augment_max), folds=cfg.audit_folds, force=True),
+            train_run=_fold_run)
         if seed == 0 and len(cfg.lr_phase2) > 1:
             lr_used = _choose_lr(cfg, sd, s1.best_checkpoint, ar.files, log)
         for v in variants:

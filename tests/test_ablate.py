@@ -3,6 +3,9 @@ one small end-to-end run (identical starts, output schema, same seed -> same tab
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -67,8 +70,6 @@ def test_summarise_mean_sd_and_ci_against_control():
 
 
 def test_config_validation():
-    from pathlib import Path
-
     from pipelines.ablate import AblateConfig
 
     with pytest.raises(ConfigError, match="unknown --variants \\['xx'\\]"):
@@ -130,6 +131,29 @@ def test_same_seed_same_table_and_refuses_clobber(small_ablation):
     cols = [c for c in res.table.columns if c != "train_seconds"]
     pd.testing.assert_frame_equal(res.table[cols], again.table[cols])
     assert res.text == again.text
+
+
+def test_audit_folds_feed_rw_out_of_fold(tmp_path):
+    """--audit-folds K: the ablation's audit scores train images with fold models (each train
+    image by a model that did not see it) and RW reads that table."""
+    from test_train import make_toy
+
+    from pipelines.ablate import AblateConfig, run_ablation
+
+    with pytest.raises(ConfigError, match="--audit-folds"):
+        AblateConfig(Path("s"), Path("o"), audit_folds=1).validate()
+    splits = make_toy(tmp_path / "toy")
+    cfg = AblateConfig(splits_dir=splits, out=tmp_path / "f", seeds=1, variants=("rw",),
+                       image_size=(96, 64), hidden=32, width=16, epochs_phase1=2,
+                       epochs_phase2=1, batch_size=8, boxes=tmp_path / "toy" / "boxes.parquet",
+                       cache_dir=tmp_path / "cache", freeze_backbone=True, audit_folds=2,
+                       n_bootstrap=200)
+    res = run_ablation(cfg, log=lambda m: None)
+    scores = pd.read_parquet(tmp_path / "f" / "seed0" / "audit" / "label_scores")
+    train = scores[scores["split"] == "train"]
+    assert train["fold"].notna().all() and set(train["fold"].unique()) == {0, 1}
+    assert list(res.table["variant"]) == ["phase1", "control", "rw"]
+    assert json.loads((tmp_path / "f" / "config.json").read_text())["audit_folds"] == 2
 
 
 def test_cli_refuses_unknown_variant(tmp_path):

@@ -52,13 +52,16 @@ def _size(ctx, param, value):
               help="Frozen tiny CNN with cached features (much faster, weaker).")
 @click.option("--augment-max", type=click.IntRange(min=0), default=None,
               help="AG: search at most this many (most uncertain) train images.")
+@click.option("--audit-folds", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Score train images out of fold (K fold models, as `bddoia audit --folds K`) "
+              "for RW and AG; 0 = in-sample.")
 @click.option("--bootstrap", "n_bootstrap", type=click.IntRange(min=100), default=2000,
               show_default=True, help="Paired bootstrap resamples of test images.")
 @force_option
 def ablate(splits_dir: Path, out: Path, seeds: int, variants: tuple[str, ...], boxes: Path | None,
            epochs: int, epochs_phase2: int, lr: float, lr_phase2: tuple[float, ...],
            image_size: tuple[int, int], batch_size: int, freeze_backbone: bool,
-           augment_max: int | None, n_bootstrap: int, force: bool) -> None:
+           augment_max: int | None, audit_folds: int, n_bootstrap: int, force: bool) -> None:
     """Train phase 1 per seed, then each phase-2 variant and a control from the same weights.
 
     The control is phase 2 with the same steps and lr but no AG, SP or RW. Best epochs,
@@ -78,7 +81,8 @@ def ablate(splits_dir: Path, out: Path, seeds: int, variants: tuple[str, ...], b
                        boxes=boxes, epochs_phase1=epochs, epochs_phase2=epochs_phase2,
                        lr_phase1=lr, lr_phase2=lr_phase2, image_size=image_size,
                        batch_size=batch_size, freeze_backbone=freeze_backbone,
-                       augment_max=augment_max, n_bootstrap=n_bootstrap, force=force)
+                       augment_max=augment_max, audit_folds=audit_folds,
+                       n_bootstrap=n_bootstrap, force=force)
     res = run_ablation(cfg, log=echo_err)
     result(res.text)
     result(f"\nwrote {res.out}/ablation.parquet ({len(res.table)} rows) and "
