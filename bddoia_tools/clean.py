@@ -436,6 +436,9 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
 
     for t in targets:
         ensure_writable(t, force)
+    if cache_path is not None and cfg.cache_dir is not None:  # (the default lives in OUT)
+        _check_cache_dir(cache_path.parent, [cfg.root, ds.layout.images_dir,
+                                             ds.layout.annotations_dir])
     say(f"Layout: images in {ds.layout.images_dir}, annotations in {ds.layout.annotations_dir}; "
         f"{len(ds.records):,} records in {', '.join(ds.splits)}")
     for n in [*ds.notices, *ds.warnings]:
@@ -640,6 +643,20 @@ def _find_file_duplicates(
         cache.pixel_hashes = {probes[f].sha256: h for f, h in pixel_hash.items()}  # type: ignore[union-attr,misc]
     tick("verify")
     return edges, pixel_hash
+
+
+def _check_cache_dir(folder: Path, inputs: Sequence[Path | None]) -> None:
+    """A re-run cache inside the dataset would write into the source folders: refused."""
+    from bddoia_tools.errors import ConfigError
+
+    real = Path(os.path.realpath(folder))
+    for inp in inputs:
+        if inp is None:
+            continue
+        ip = Path(os.path.realpath(inp))
+        if real == ip or ip in real.parents:
+            raise ConfigError(f"--cache-dir {folder} lies inside the dataset ({inp}), whose files "
+                              "clean never writes; choose a folder outside it, or --no-cache")
 
 
 def _fill_from_cache(path: Path | None, paths: list[str], probes: list[ImageProbe | None],

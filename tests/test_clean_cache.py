@@ -169,3 +169,16 @@ def test_unwritable_cache_is_a_note_not_a_failure(dataset, tmp_path):
     said = _run(root, tmp_path / "out", cache_dir=blocker / "sub")
     assert any("re-run cache was not written" in s for s in said), said
     _same_outputs(cold, tmp_path / "out")
+
+
+def test_cache_dir_inside_the_dataset_is_refused(dataset, tmp_path):
+    from bddoia_tools.errors import ConfigError
+
+    root, _cold = dataset
+    before = sorted(p.name for p in root.rglob("*"))
+    with pytest.raises(ConfigError, match="inside the dataset"):
+        _run(root, tmp_path / "out", cache_dir=root / "data" / "cache")
+    assert sorted(p.name for p in root.rglob("*")) == before
+    r = CliRunner().invoke(cli, ["clean", str(root), "--out", str(tmp_path / "o2"), "--workers",
+                                 "1", "--cache-dir", str(root)])
+    assert r.exit_code != 0 and "Error:" in r.output and "--no-cache" in r.output
