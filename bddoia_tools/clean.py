@@ -40,6 +40,7 @@ from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
 from bddoia_tools.near_dup import NearDupConfig, find_candidates, shortlist, verify_pairs
 from bddoia_tools.oia_format import Dataset, Record, read_dataset, unsafe_path_reason
 from bddoia_tools.outputs import begin_outputs, commit_outputs
+from bddoia_tools.probe_cache import CACHE_DIR, CACHE_FILE, ProbeCache, save
 from bddoia_tools.rules import RuleConfig, describe_violation, label_counts, learn_rules, violations
 from bddoia_tools.schema import (
     DROPPING_ISSUES,
@@ -52,8 +53,6 @@ from bddoia_tools.schema import (
 if TYPE_CHECKING:
     import pandas as pd
     import pyarrow as pa
-
-    from bddoia_tools.probe_cache import ProbeCache
 else:
 
     class _LazyModule:
@@ -159,8 +158,6 @@ class CleanConfig:
 
     def cache_file(self, out: Path) -> Path | None:
         """The re-run cache file of a run writing into ``out`` (None without a cache)."""
-        from bddoia_tools.probe_cache import CACHE_DIR, CACHE_FILE
-
         if not self.cache:
             return None
         return Path(self.cache_dir or Path(out) / CACHE_DIR) / CACHE_FILE
@@ -663,12 +660,11 @@ def _fill_from_cache(path: Path | None, paths: list[str], probes: list[ImageProb
                      cfg: CleanConfig, say: Callable[[str], None]) -> ProbeCache | None:
     """Complete the probes the image workers found in the re-run cache (re-probing any this
     process cannot fill, e.g. a cache replaced meanwhile); None when the cache is off."""
-    from bddoia_tools.imaging import probe_file
-    from bddoia_tools.probe_cache import ProbeCache
+    from bddoia_tools.imaging import probe_file, probe_fingerprint
 
     if path is None:
         return None
-    cache = ProbeCache.load(path, cfg.max_pixels, cfg.near, len(paths))
+    cache = ProbeCache.load(path, probe_fingerprint(cfg.max_pixels), cfg.near, len(paths))
     if cache.note:
         say(f"  note: {cache.note}")
     hits = 0
@@ -684,13 +680,15 @@ def _fill_from_cache(path: Path | None, paths: list[str], probes: list[ImageProb
     return cache
 
 
-def _save_cache(path: Path, probes: list[ImageProbe | None], cache: ProbeCache, cfg: CleanConfig, say: Callable[[str], None]) -> None:
+def _save_cache(path: Path, probes: list[ImageProbe | None], cache: ProbeCache, cfg: CleanConfig,
+                say: Callable[[str], None]) -> None:
     """Write this run's entries; a failure is a note (the outputs are already complete)."""
     from bddoia_tools.errors import BddoiaError
-    from bddoia_tools.probe_cache import save
+    from bddoia_tools.imaging import probe_fingerprint
 
     try:
-        save(path, probes, cache.pixel_hashes, cache.scores, cfg.max_pixels, cfg.near)
+        save(path, probes, cache.pixel_hashes, cache.scores, probe_fingerprint(cfg.max_pixels),
+             cfg.near)
     except BddoiaError as exc:
         say(f"  note: the re-run cache was not written ({exc}); the outputs are complete")
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from bddoia_tools.parallel import available_cpus, pool_context
+from bddoia_tools.probe_cache import known_shas
 
 #: Thumbnail (width, height) kept per image for verification: 96×54 grayscale = 5.2 KB, so
 #: 25,000 images hold 130 MB. Large enough that a car at 1280×720 still spans several pixels.
@@ -56,6 +57,9 @@ DEFAULT_MAX_BYTES = 64 * 2**20
 #: pHash: DCT of a HASH_SIZE×HASH_SIZE grayscale image, low HASH_BITS_SIDE² coefficients.
 HASH_SIZE = 32
 HASH_BITS_SIDE = 8
+
+#: Bumped whenever how a probe is computed changes (a re-run cache made before is then ignored).
+PROBE_FORMAT = 1
 
 # Failure codes (the manifest's issue codes of docs/CONTRACTS.md).
 MISSING = "missing_image"
@@ -582,12 +586,20 @@ def pixel_hash_file(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> str
 _KNOWN: frozenset[bytes] = frozenset()
 
 
+def probe_fingerprint(max_pixels: int) -> dict[str, Any]:
+    """What a probe depends on besides the file's bytes (the re-run cache's key; imports
+    OpenCV)."""
+    import cv2
+
+    return {"format": PROBE_FORMAT, "opencv": cv2.__version__, "thumb": list(THUMB_SIZE),
+            "hash_size": HASH_SIZE, "hash_bits": HASH_BITS_SIDE,
+            "reduced_min_width": REDUCED_MIN_WIDTH, "max_pixels": int(max_pixels)}
+
+
 def _load_known(cache: str | None, max_pixels: int) -> frozenset[bytes]:
     if cache is None:
         return frozenset()
-    from bddoia_tools.probe_cache import known_shas
-
-    return known_shas(cache, max_pixels)
+    return known_shas(cache, probe_fingerprint(max_pixels))
 
 
 def _worker_init(cache: str | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:

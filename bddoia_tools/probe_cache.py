@@ -12,8 +12,9 @@ computes anyway, so a changed, renamed or moved file can never be served a stale
 - per ordered pair of sha256s and zoom flag, the verification score of the thumbnails.
 
 Entries are only valid for the settings that produced them: the file's ``meta`` holds a
-fingerprint (cache format, OpenCV version, thumbnail and hash sizes, ``--max-pixels``; for the
-scores also the near-duplicate settings). A cache whose fingerprint differs, that cannot be read,
+fingerprint (cache format, OpenCV version, thumbnail and hash sizes, ``--max-pixels``: made by
+:func:`bddoia_tools.imaging.probe_fingerprint`; for the scores also the near-duplicate
+settings). A cache whose fingerprint differs, that cannot be read,
 or whose arrays do not fit together is ignored as a whole (the run says so and rewrites it).
 
 The file (``OUT/.bddoia-cache/clean.npz`` unless ``--cache-dir`` says otherwise) holds the
@@ -29,36 +30,25 @@ import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bddoia_tools.imaging import (
-    HASH_BITS_SIDE,
-    HASH_SIZE,
-    REDUCED_MIN_WIDTH,
-    THUMB_SIZE,
-    ImageProbe,
-)
+from bddoia_tools.atomic import sweep_stale_temps, write_bytes_atomic
+
+if TYPE_CHECKING:
+    from bddoia_tools.imaging import ImageProbe
 
 #: Folder inside OUT for caches, and the file of ``clean``'s.
 CACHE_DIR = ".bddoia-cache"
 CACHE_FILE = "clean.npz"
-#: Bumped whenever what is stored, or how a probe or a score is computed, changes.
+#: Bumped whenever what is stored changes (how a probe is computed: the fingerprint's own
+#: ``format``, :data:`bddoia_tools.imaging.PROBE_FORMAT`).
 FORMAT = 1
 
 _HEX = "S64"
 #: An upper bound of one image's entries in the file (thumbnail, digests, a few pair scores).
 _MAX_ENTRY_BYTES = 16 * 1024  # sha256 hex digests as fixed-width ASCII (no trailing-NUL trouble of raw digests)
-
-
-def probe_fingerprint(max_pixels: int) -> dict[str, Any]:
-    """What a cached probe depends on besides the bytes (imports OpenCV)."""
-    import cv2
-
-    return {"format": FORMAT, "opencv": cv2.__version__, "thumb": list(THUMB_SIZE),
-            "hash_size": HASH_SIZE, "hash_bits": HASH_BITS_SIDE,
-            "reduced_min_width": REDUCED_MIN_WIDTH, "max_pixels": int(max_pixels)}
 
 
 def score_fingerprint(near: Any) -> dict[str, Any]:
@@ -75,11 +65,11 @@ def read_meta(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def known_shas(path: str | Path, max_pixels: int) -> frozenset[bytes]:
+def known_shas(path: str | Path, fingerprint: dict[str, Any]) -> frozenset[bytes]:
     """sha256 hex digests (ASCII bytes) whose probe the cache at ``path`` holds, or an empty set
-    when there is no usable cache for this ``max_pixels`` (what an image worker skips)."""
+    when there is no cache made with this probe ``fingerprint`` (what an image worker skips)."""
     meta = read_meta(Path(path))
-    if meta is None or meta.get("probe") != probe_fingerprint(max_pixels):
+    if meta is None or meta.get("probe") != {**fingerprint, "cache_format": FORMAT}:
         return frozenset()
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -99,10 +89,13 @@ class ProbeCache:
     note: str = ""
 
     @classmethod
-    def load(cls, path: Path, max_pixels: int, near: Any, n_files: int | None = None) -> ProbeCache:
+    def load(cls, path: Path, fingerprint: dict[str, Any], near: Any,
+             n_files: int | None = None) -> ProbeCache:
         """Read ``path``; a missing file is an empty cache, an unusable one an empty cache with
-        a ``note``. Never raises for the file's content. ``n_files``: the run's number of
-        files; a cache far larger than that many entries could hold is not loaded."""
+        a ``note``. Never raises for the file's content. ``fingerprint``: the probe fingerprint
+        of this run (its ``thumb`` is the thumbnails' (width, height)); ``near``: its
+        near-duplicate settings; ``n_files``: its number of files (a cache far larger than that
+        many entries could hold is not loaded)."""
         try:
             size = path.stat().st_size
         except OSError:
@@ -113,11 +106,12 @@ class ProbeCache:
         meta = read_meta(path)
         if meta is None:
             return cls(note=f"cache {path} could not be read; ignored and rewritten")
-        if meta.get("probe") != probe_fingerprint(max_pixels):
+        if meta.get("probe") != {**fingerprint, "cache_format": FORMAT}:
             return cls(note=f"cache {path} was made with other settings or another OpenCV; "
                             "ignored and rewritten")
         try:
-            out = cls._entries(path, score_fingerprint(near) == meta.get("score"))
+            out = cls._entries(path, score_fingerprint(near) == meta.get("score"),
+                               tuple(fingerprint["thumb"]))
         except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError,
                 UnicodeDecodeError) as exc:
             return cls(note=f"cache {path} is damaged ({type(exc).__name__}); ignored and "
@@ -125,8 +119,8 @@ class ProbeCache:
         return out
 
     @classmethod
-    def _entries(cls, path: Path, scores_valid: bool) -> ProbeCache:
-        w, h = THUMB_SIZE
+    def _entries(cls, path: Path, scores_valid: bool, thumb: tuple[int, int]) -> ProbeCache:
+        w, h = thumb
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
         n = len(a["sha"])
@@ -171,23 +165,22 @@ def cacheable(p: ImageProbe | None) -> bool:
 
 
 def save(path: Path, probes: Iterable[ImageProbe | None], pixel_hashes: dict[str, str],
-         scores: dict[tuple[str, str, bool], float], max_pixels: int, near: Any) -> int:
+         scores: dict[tuple[str, str, bool], float], fingerprint: dict[str, Any],
+         near: Any) -> int:
     """Write the cache atomically (this run's entries only); returns its size in bytes.
 
     Raises:
         OutputError: the OS refused the write.
     """
-    from bddoia_tools.atomic import sweep_stale_temps, write_bytes_atomic
-
     seen: dict[str, ImageProbe] = {}
     for p in probes:
         if cacheable(p):
             seen.setdefault(p.sha256, p)  # type: ignore[union-attr,arg-type]
     keep: Sequence[ImageProbe] = [seen[s] for s in sorted(seen)]
-    w, h = THUMB_SIZE
+    w, h = fingerprint["thumb"]
     thumbs = np.frombuffer(b"".join(p.thumb for p in keep), np.uint8)  # type: ignore[misc]
     sk = sorted(scores)
-    meta = {"probe": probe_fingerprint(max_pixels), "score": score_fingerprint(near)}
+    meta = {"probe": {**fingerprint, "cache_format": FORMAT}, "score": score_fingerprint(near)}
     arrays = {
         "meta": np.array(json.dumps(meta, sort_keys=True)),
         "sha": np.array([p.sha256 for p in keep], dtype=_HEX),

@@ -147,11 +147,14 @@ def main() -> None:
     ap.add_argument("--mislabeled-mass", type=float, default=0.9)
     ap.add_argument("--reuse", action="store_true", help="--rw-only: keep finished phase-1 runs")
     ap.add_argument("--out-name", default=None, help="--rw-only: folder under WORK/noisy")
+    ap.add_argument("--data-seed", type=int, default=0, help="synth seed of the data sets (another "
+                    "seed gives another data set, e.g. to tune a setting away from the one "
+                    "reported; use another --work)")
     a = ap.parse_args()
     from pipelines.ablate import AblateConfig, run_ablation
 
     if a.rw_only:
-        splits = prepare(a.work, "noisy", a.n, a.size, 0)
+        splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
         rw_only(a, splits, a.work / "noisy" / (a.out_name or "rw_only"))
         return
 
@@ -159,7 +162,7 @@ def main() -> None:
     t_all = time.perf_counter()
     for name in a.datasets.split(","):
         t0 = time.perf_counter()
-        splits = prepare(a.work, name, a.n, a.size, 0)
+        splits = prepare(a.work, name, a.n, a.size, a.data_seed)
         out = a.work / name / "ablate"
         cfg = AblateConfig(
             splits_dir=splits, out=out, seeds=a.seeds, variants=tuple(a.variants.split(",")),

@@ -18,6 +18,7 @@ from test_clean import RULES, SIZE, build_fixture, jpeg, scene
 from bddoia_tools import probe_cache
 from bddoia_tools.clean import DUPLICATES_FILE, MANIFEST_FILE, REPORT_FILE, CleanConfig, clean
 from bddoia_tools.cli import cli
+from bddoia_tools.imaging import DEFAULT_MAX_PIXELS, probe_fingerprint
 
 OUTPUTS = (MANIFEST_FILE, DUPLICATES_FILE, REPORT_FILE)
 
@@ -83,7 +84,7 @@ def test_changed_image_is_probed_again(dataset, tmp_path):
     files = sorted((copy / "data").glob("*.jpg"))
     sha = {f: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
     victim = next(f for f in files if list(sha.values()).count(sha[f]) == 1
-                  and sha[f].encode() in probe_cache.known_shas(_cache(out), CleanConfig(None).max_pixels))
+                  and sha[f].encode() in probe_cache.known_shas(_cache(out), probe_fingerprint(DEFAULT_MAX_PIXELS)))
     victim.write_bytes(jpeg(scene(4242)))
 
     def hits(said: list[str]) -> int:
