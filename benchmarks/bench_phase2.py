@@ -170,7 +170,8 @@ def main() -> None:
             boxes=a.work / name / "synth" / "boxes.parquet", epochs_phase1=a.epochs,
             lr_phase1=a.lr, epochs_phase2=a.epochs_phase2,
             lr_phase2=tuple(float(v) for v in a.lr_phase2.split(",")),
-            augment_max=a.augment_max, audit_folds=a.folds, force=True)
+            augment_max=a.augment_max, audit_folds=a.folds, mislabeled_mass=a.mislabeled_mass,
+            force=True)
         res = run_ablation(cfg, log=lambda m: print("  " + m, file=sys.stderr, flush=True))
         rw = mislabeled_weights(out, a.work / name / "synth", a.seeds) if name == "noisy" else []
         summ = res.table

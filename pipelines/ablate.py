@@ -98,6 +98,8 @@ class AblateConfig:
     #: K > 0: the audit scores train images out of fold (``bddoia audit --folds K``), so RW and
     #: AG read scores of models that did not train on the image; 0: in-sample
     audit_folds: int = 0
+    #: RW's "confident contradiction" level of the audit (``AuditRules.mislabeled_mass``)
+    mislabeled_mass: float = 0.9
     n_bootstrap: int = 2000  # paired bootstrap resamples of test images
     torch_threads: int = 1
     force: bool = False
@@ -402,7 +404,8 @@ def run_ablation(cfg: AblateConfig, log: Callable[[str], None] = print) -> Ablat
         ar = A.run_audit(A.AuditConfig(
             checkpoint=Path(s1.best_checkpoint), splits_dir=cfg.splits_dir, out=sd / "audit",
             splits=("train", "val"), augment=needs_ag, cache_dir=cfg.cache_dir,
-            rules=A.AuditRules(augment_max=cfg.augment_max), folds=cfg.audit_folds, force=True),
+            rules=A.AuditRules(augment_max=cfg.augment_max, mislabeled_mass=cfg.mislabeled_mass),
+            folds=cfg.audit_folds, force=True),
             train_run=_fold_run)
         if seed == 0 and len(cfg.lr_phase2) > 1:
             lr_used = _choose_lr(cfg, sd, s1.best_checkpoint, ar.files, log)
