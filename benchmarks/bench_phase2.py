@@ -18,9 +18,17 @@ whole ablation) and prints the RW weights of the planted errors, per planted kin
 ``--folds K`` audits out of fold (``bddoia audit --folds K``) and ``--mislabeled`` /
 ``--weight-mislabeled`` set the audit's RW options.
 
+On the noisy set the test labels carry the same noise as train and val, so a model that stops
+fitting the noise is not rewarded on them. After the noisy ablation the script therefore scores
+every run's best checkpoint a second time against the *clean* test labels of ``truth.json``
+(every planted test error undone; a sibling ``splits_clean_test/`` folder, same images and
+features): the same table and CI, with the labels a user cannot see. Nothing is chosen on it:
+best epochs, thresholds and lr stay chosen on the (noisy) val split. ``--rescore-clean-test``
+does only this, on the ablation already in ``WORK/noisy/ablate`` (or ``--ablate-dir``).
+
 Bar (issue 13): on the noisy set "all" beats the control on action F1all with the CI's lower
-bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS; it never
-tunes on test.
+bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS for both
+test labelings of the noisy set; it never tunes on test.
 """
 
 from __future__ import annotations
@@ -52,6 +60,70 @@ def prepare(work: Path, name: str, n: int, size: str, seed: int) -> Path:
             "--force")
     _bddoia("splits", str(root / "clean"))
     return splits
+
+
+def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
+    """``splits``' sibling ``splits_clean_test/``: train and val as they are, test with every
+    planted label error of ``synth/truth.json`` undone (matched by file name, since ``bddoia
+    splits`` re-splits records). Returns the folder and the number of test images changed."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from bddoia_tools.labels import N_ACTIONS
+
+    truth = json.loads((synth / "truth.json").read_text())
+    clean = {e["file_name"]: e["clean"] for e in truth.get("label_noise", [])}
+    dest = splits.parent / "splits_clean_test"
+    dest.mkdir(exist_ok=True)
+    for name in ("train.parquet", "val.parquet"):
+        (dest / name).write_bytes((splits / name).read_bytes())
+    t = pq.read_table(splits / "test.parquet")
+    names = t.column("file_name").to_pylist()
+    acts, reas = t.column("actions").to_pylist(), t.column("reasons").to_pylist()
+    changed = 0
+    for k, f in enumerate(names):
+        if f in clean:
+            new_a, new_r = clean[f][:N_ACTIONS], clean[f][N_ACTIONS:]
+            changed += (list(acts[k]) != new_a) or (list(reas[k]) != new_r)
+            acts[k], reas[k] = new_a, new_r
+    t = t.set_column(t.schema.get_field_index("actions"), t.schema.field("actions"),
+                     pa.array(acts, type=t.schema.field("actions").type))
+    t = t.set_column(t.schema.get_field_index("reasons"), t.schema.field("reasons"),
+                     pa.array(reas, type=t.schema.field("reasons").type))
+    pq.write_table(t, dest / "test.parquet")
+    return dest, changed
+
+
+def rescore_clean_test(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> str:
+    """The ablation's table and CI again, every run's best checkpoint scored on clean test
+    labels (:func:`clean_test_splits`); returns the printed text."""
+    import pandas as pd
+
+    from pipelines.ablate import PHASE1, AblateConfig, _evaluate, format_tables, summarise
+
+    dest, changed = clean_test_splits(splits, synth)
+    cfg = AblateConfig(splits_dir=dest, out=ablate_out)
+    rows, images = [], []
+    for sd in sorted(ablate_out.glob("seed*")):
+        seed = int(sd.name[4:])
+        for run in sorted(p for p in sd.iterdir() if (p / "summary.json").is_file()):
+            best = json.loads((run / "summary.json").read_text())["best_checkpoint"]
+            metrics, img = _evaluate(cfg, best)
+            variant = PHASE1 if run.name == "phase1" else run.name
+            rows.append({"variant": variant, "seed": seed, **metrics})
+            images.append(img.assign(variant=variant, seed=seed))
+    summary = summarise(pd.DataFrame(rows), pd.concat(images, ignore_index=True), n_boot)
+    n_test = len(images[0]) if images else 0
+    text = (f"Scored again on clean test labels ({changed} of {n_test} test images had a planted "
+            f"label error, undone here; checkpoints, epochs and thresholds as chosen on noisy "
+            f"val):\n" + format_tables(summary))
+    s = summary.set_index("variant")
+    if "all" in s.index:
+        lo, hi = s.loc["all", "ci_lo_action_F1all"], s.loc["all", "ci_hi_action_F1all"]
+        text += (f"\n\nbar (noisy, clean test labels, all - control, action F1all: CI lower "
+                 f"bound > 0): {'PASS' if lo > 0 else 'MISS'} "
+                 f"({s.loc['all', 'delta_action_F1all']:+.3f} [{lo:+.3f}, {hi:+.3f}])")
+    return text
 
 
 def mislabeled_weights(ablate_out: Path, synth: Path, seeds: int,
@@ -147,12 +219,21 @@ def main() -> None:
     ap.add_argument("--mislabeled-mass", type=float, default=0.9)
     ap.add_argument("--reuse", action="store_true", help="--rw-only: keep finished phase-1 runs")
     ap.add_argument("--out-name", default=None, help="--rw-only: folder under WORK/noisy")
+    ap.add_argument("--rescore-clean-test", action="store_true",
+                    help="only score the noisy ablation's checkpoints again on clean test labels")
+    ap.add_argument("--ablate-dir", type=Path, default=None,
+                    help="--rescore-clean-test: the ablation folder (default WORK/noisy/ablate)")
     ap.add_argument("--data-seed", type=int, default=0, help="synth seed of the data sets (another "
                     "seed gives another data set, e.g. to tune a setting away from the one "
                     "reported; use another --work)")
     a = ap.parse_args()
     from pipelines.ablate import AblateConfig, run_ablation
 
+    if a.rescore_clean_test:
+        splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
+        print(rescore_clean_test(a.ablate_dir or a.work / "noisy" / "ablate", splits,
+                                 a.work / "noisy" / "synth"))
+        return
     if a.rw_only:
         splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
         rw_only(a, splits, a.work / "noisy" / (a.out_name or "rw_only"))
@@ -199,6 +280,9 @@ def main() -> None:
             print(f"\nbar ({name}, all - control, action F1all: {bar}): "
                   f"{'PASS' if ok else 'MISS'} ({s.loc['all', 'delta_action_F1all']:+.3f} "
                   f"[{lo:+.3f}, {hi:+.3f}])")
+        if name == "noisy":
+            print("\n" + rescore_clean_test(out, splits, a.work / name / "synth",
+                                            cfg.n_bootstrap))
         report[name] = {"seconds": time.perf_counter() - t0, "rw_mislabeled": rw,
                         "text": res.text}
     print(f"\ntotal {time.perf_counter() - t_all:.0f} s")
