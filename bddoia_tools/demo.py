@@ -174,6 +174,18 @@ def phase1_config(cfg: DemoConfig, p: dict[str, Path], out: Path | None = None):
                          patience=cfg.epochs_phase1, **_train_common(cfg, p))
 
 
+def phase2_config(cfg: DemoConfig, p: dict[str, Path], init: str, reweight: str,
+                  out: Path | None = None):
+    """The demo's phase-2 :class:`pipelines.train.TrainConfig` (SP + RW from ``init`` with the
+    audit's ``reweight`` table), written to ``out`` (default ``p["phase2"]``): what ``run_demo``
+    trains, and what ``benchmarks/demo_schedule.py --phase 2`` varies the lr and epochs of."""
+    from pipelines import train as T
+
+    return T.TrainConfig(out=str(out or p["phase2"]), phase=2, init=init,
+                         epochs=cfg.epochs_phase2, separate_selectors=True, reweight=reweight,
+                         lr=cfg.lr_phase2, patience=cfg.epochs_phase2, **_train_common(cfg, p))
+
+
 def clean_findings(report: dict[str, Any]) -> dict[str, Any]:
     """The headline of ``clean_report.json``: records, kept, non-zero counts per code."""
     per_code = {code: int(row.get("total", 0)) for code, row in report.get("per_code", {}).items()
@@ -241,7 +253,6 @@ def run_demo(cfg: DemoConfig, log: Callable[[str], None] = print,
     sr = SP.run_splits(p["clean"], SP.SplitConfig(seed=cfg.seed), force=cfg.force)
     done("splits", t0, ", ".join(f"{k_} {v}" for k_, v in sr.sizes.items()))
 
-    common = _train_common(cfg, p)
     t0 = stage("train phase 1")
     r1 = T.train(phase1_config(cfg, p))
     res.checkpoints["phase 1"] = Path(r1.best_checkpoint)
@@ -257,10 +268,7 @@ def run_demo(cfg: DemoConfig, log: Callable[[str], None] = print,
                       f"{ar.rows.get('ambiguity', 0)} ambiguity rows")
 
     t0 = stage("train phase 2")
-    r2 = T.train(T.TrainConfig(out=str(p["phase2"]), phase=2, init=r1.best_checkpoint,
-                               epochs=cfg.epochs_phase2, separate_selectors=True,
-                               reweight=str(ar.files["reweighting"]), lr=cfg.lr_phase2,
-                               patience=cfg.epochs_phase2, **common))
+    r2 = T.train(phase2_config(cfg, p, r1.best_checkpoint, str(ar.files["reweighting"])))
     res.checkpoints["phase 2"] = Path(r2.best_checkpoint)
     done("train phase 2", t0, f"{r2.epochs_completed} epochs, best epoch {r2.best_epoch}")
 

@@ -1,7 +1,12 @@
-"""The demo's phase-1 learning rate, chosen on val over seeds (docs/MODEL.md, "The demo's schedule").
+"""The demo's learning rates, chosen on val over seeds (docs/MODEL.md, "The demo's schedule").
 
     python benchmarks/demo_seeds.py --work /tmp/demo_seeds --seeds 0,1,2       # the seeds' data
     python benchmarks/demo_schedule.py --work /tmp/demo_seeds --seeds 0,1,2 --lrs 1e-3,2e-3,4e-3,8e-3
+    python benchmarks/demo_schedule.py --work /tmp/demo_seeds --phase 2 --lrs 2e-4,5e-4,1e-3,2e-3
+
+``--phase 2`` does the same for phase 2 (``bddoia_tools.demo.phase2_config``: SP + RW), started
+from each seed's demo phase-1 checkpoint with its audit's reweighting table (both made by
+``demo_seeds.py``), into ``WORK/schedule/p2_s<S>_lr<LR>_e<E>``; ``--epochs`` sets its length.
 
 For each seed, the demo's own phase-1 training (``bddoia_tools.demo.phase1_config``: tiny model,
 160x96, batch 16, one torch thread, lr x0.1 after 2/3 of the epochs, best epoch by val AUC) is
@@ -25,21 +30,35 @@ def sd(v: list[float]) -> float:
     return statistics.stdev(v) if len(v) > 1 else 0.0
 
 
-def run_one(work: Path, seed: int, lr: float, epochs: int | None, reuse: bool) -> dict:
-    from bddoia_tools.demo import DemoConfig, paths, phase1_config
+def run_one(work: Path, seed: int, lr: float, epochs: int | None, reuse: bool,
+            phase: int = 1) -> dict:
+    from bddoia_tools.demo import DemoConfig, paths, phase1_config, phase2_config
     from pipelines import train as T
 
     data = work / f"seed{seed}"
     if not (data / "clean" / "splits" / "train.parquet").is_file():
         sys.exit(f"Error: {data / 'clean' / 'splits'} has no splits; run "
                  f"`python benchmarks/demo_seeds.py --work {work} --seeds {seed}` first")
-    cfg = DemoConfig(out=data, seed=seed, lr=lr, force=True)
-    if epochs:
-        cfg = replace(cfg, epochs_phase1=epochs)
-    out = work / "schedule" / f"s{seed}_lr{lr:g}_e{cfg.epochs_phase1}"
+    p = paths(data)
+    if phase == 1:
+        cfg = DemoConfig(out=data, seed=seed, lr=lr, force=True)
+        if epochs:
+            cfg = replace(cfg, epochs_phase1=epochs)
+        out = work / "schedule" / f"s{seed}_lr{lr:g}_e{cfg.epochs_phase1}"
+        train_cfg = phase1_config(cfg, p, out=out)
+    else:
+        cfg = DemoConfig(out=data, seed=seed, lr_phase2=lr, force=True)
+        if epochs:
+            cfg = replace(cfg, epochs_phase2=epochs)
+        init, table = p["phase1"] / "best.pt", p["audit"] / "reweighting"
+        if not init.is_file() or not table.exists():
+            sys.exit(f"Error: {init} or {table} is missing; run `python benchmarks/demo_seeds.py "
+                     f"--work {work} --seeds {seed}` first")
+        out = work / "schedule" / f"p2_s{seed}_lr{lr:g}_e{cfg.epochs_phase2}"
+        train_cfg = phase2_config(cfg, p, str(init), str(table), out=out)
     summary = out / "summary.json"
     if not (reuse and summary.is_file()):
-        T.train(phase1_config(cfg, paths(data), out=out))
+        T.train(train_cfg)
     s = json.loads(summary.read_text())
     return {"seed": seed, "lr": lr, "best_epoch": s["best_epoch"], **s["val"]}
 
@@ -49,13 +68,15 @@ def main(argv=None) -> None:
     ap.add_argument("--work", type=Path, required=True, help="demo_seeds.py's --work")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--lrs", default="1e-3,2e-3,4e-3,8e-3")
-    ap.add_argument("--epochs", type=int, default=None, help="phase-1 epochs (default: the demo's)")
+    ap.add_argument("--phase", type=int, choices=(1, 2), default=1)
+    ap.add_argument("--epochs", type=int, default=None, help="epochs of that phase (default: the "
+                    "demo's)")
     ap.add_argument("--reuse", action="store_true")
     a = ap.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",")]
     lrs = [float(x) for x in a.lrs.split(",")]
-    rows = [run_one(a.work, s, lr, a.epochs, a.reuse) for lr in lrs for s in seeds]
-    print(f"\ndemo phase 1 on val, seeds {', '.join(map(str, seeds))} (per seed, then mean ± sd)")
+    rows = [run_one(a.work, s, lr, a.epochs, a.reuse, a.phase) for lr in lrs for s in seeds]
+    print(f"\ndemo phase {a.phase} on val, seeds {', '.join(map(str, seeds))} (per seed, then mean ± sd)")
     print(f"{'lr':>8s} {'val AUC per seed':>26s} {'mean val AUC':>14s} {'val action F1all':>18s} "
           f"{'best epochs':>12s}")
     mean_auc = {}
