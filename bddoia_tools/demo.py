@@ -59,11 +59,11 @@ class DemoConfig:
     # The checkpoint phase 2 starts from is the epoch with the best val AUC (early_stop
     # val_auc, patience = epochs).
     epochs_phase1: int = 30
-    # Phase 2: the lr `bddoia ablate` chose on val (benchmarks/bench_phase2.py, docs/MODEL.md
-    # "Phase-2 ablation"): the control's val action F1all picked 5e-4 over 1e-4 on both the
-    # noisy and the clean set; 8 epochs as there, best epoch on val AUC. Measured with the frozen
-    # tiny CNN; the demo trains the CNN too, so this is a transfer, not a demo-specific search,
-    # and 8 epochs were not shown to be enough (val AUC still rose at the last epoch there).
+    # Phase 2: 8 epochs (the ablation's length), best epoch on val AUC. The lr, 8e-3, was chosen
+    # on val over seeds 0, 1, 2 from the demo's own phase-1 checkpoints and audits
+    # (benchmarks/demo_schedule.py --phase 2, docs/MODEL.md "The demo's schedule"): mean val AUC
+    # 0.871 / 0.875 / 0.879 / 0.884 / 0.888 / 0.889 for 2e-4 ... 8e-3 (5e-4, the earlier
+    # default, came from the frozen-CNN ablation); 4e-3 and 8e-3 are within 0.001.
     epochs_phase2: int = 8
     # Synthetic images at a quarter of the released 1280x720 and a small model input: what
     # benchmarks/bench_train.py found reaches action F1all ~0.85 on a CPU in minutes.
@@ -71,7 +71,7 @@ class DemoConfig:
     image_size: tuple[int, int] = (160, 96)  # model input (W, H)
     batch_size: int = 16
     lr: float = 2e-3  # phase 1 (see epochs_phase1)
-    lr_phase2: float = 5e-4  # chosen on val by `bddoia ablate` (see epochs_phase2)
+    lr_phase2: float = 8e-3  # chosen on val over seeds (see epochs_phase2)
     hidden: int = 64
     width: int = 32  # tiny backbone width
     workers: int = 0  # synth/clean processes (0 = all cores)
