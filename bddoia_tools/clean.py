@@ -368,8 +368,7 @@ def clean(
     t0 = time.perf_counter()
     # the image workers start first: they import OpenCV while this process loads pandas,
     # checks the outputs and reads the annotations
-    cache = cfg.cache_file(Path(out))
-    with probe_pool(cfg.workers, cache, cfg.max_pixels) as pool:
+    with probe_pool(cfg.workers, cfg.cache_file(Path(out)), cfg.max_pixels) as pool:
         return _clean(cfg, Path(out), force, show_progress, log, pool, t0)
 
 

@@ -56,25 +56,33 @@ def score_fingerprint(near: Any) -> dict[str, Any]:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(near).items()}
 
 
+#: What reading a damaged or foreign cache file can raise (numpy's npz reader and json).
+_UNREADABLE = (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError,
+               UnicodeDecodeError)
+
+
+def _meta(z: Any) -> dict[str, Any]:
+    return json.loads(str(z["meta"][()]))
+
+
 def read_meta(path: Path) -> dict[str, Any] | None:
     """The cache's ``meta`` (None when there is no readable cache at ``path``)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["meta"][()]))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, json.JSONDecodeError):
+            return _meta(z)
+    except _UNREADABLE:
         return None
 
 
 def known_shas(path: str | Path, fingerprint: dict[str, Any]) -> frozenset[bytes]:
     """sha256 hex digests (ASCII bytes) whose probe the cache at ``path`` holds, or an empty set
     when there is no cache made with this probe ``fingerprint`` (what an image worker skips)."""
-    meta = read_meta(Path(path))
-    if meta is None or meta.get("probe") != {**fingerprint, "cache_format": FORMAT}:
-        return frozenset()
     try:
         with np.load(path, allow_pickle=False) as z:
+            if _meta(z).get("probe") != {**fingerprint, "cache_format": FORMAT}:
+                return frozenset()
             sha = z["sha"]
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
+    except _UNREADABLE:
         return frozenset()
     return frozenset(sha.tolist()) if sha.dtype == np.dtype(_HEX) else frozenset()
 
@@ -103,26 +111,26 @@ class ProbeCache:
         if n_files is not None and size > _MAX_ENTRY_BYTES * n_files + 64 * 2**20:
             return cls(note=f"cache {path} is {size:,} bytes, more than {n_files:,} images' "
                             "entries can take; ignored and rewritten")
-        meta = read_meta(path)
-        if meta is None:
-            return cls(note=f"cache {path} could not be read; ignored and rewritten")
-        if meta.get("probe") != {**fingerprint, "cache_format": FORMAT}:
-            return cls(note=f"cache {path} was made with other settings or another OpenCV; "
-                            "ignored and rewritten")
         try:
-            out = cls._entries(path, score_fingerprint(near) == meta.get("score"),
-                               tuple(fingerprint["thumb"]))
-        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError,
-                UnicodeDecodeError) as exc:
+            with np.load(path, allow_pickle=False) as z:
+                try:
+                    meta = _meta(z)
+                except _UNREADABLE:
+                    return cls(note=f"cache {path} could not be read; ignored and rewritten")
+                if meta.get("probe") != {**fingerprint, "cache_format": FORMAT}:
+                    return cls(note=f"cache {path} was made with other settings or another "
+                                    "OpenCV; ignored and rewritten")
+                a = {k: z[k] for k in z.files}
+            return cls._entries(a, score_fingerprint(near) == meta.get("score"),
+                                tuple(fingerprint["thumb"]))
+        except _UNREADABLE as exc:
             return cls(note=f"cache {path} is damaged ({type(exc).__name__}); ignored and "
                             "rewritten")
-        return out
 
     @classmethod
-    def _entries(cls, path: Path, scores_valid: bool, thumb: tuple[int, int]) -> ProbeCache:
+    def _entries(cls, a: dict[str, np.ndarray], scores_valid: bool,
+                 thumb: tuple[int, int]) -> ProbeCache:
         w, h = thumb
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
         n = len(a["sha"])
         shapes_ok = (a["sha"].dtype == np.dtype(_HEX) and a["thumb"].shape == (n, h, w)
                      and a["thumb"].dtype == np.uint8 and a["phash"].dtype == np.uint64

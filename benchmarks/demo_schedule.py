@@ -50,12 +50,13 @@ def run_one(work: Path, seed: int, lr: float, epochs: int | None, reuse: bool,
         cfg = DemoConfig(out=data, seed=seed, lr_phase2=lr, force=True)
         if epochs:
             cfg = replace(cfg, epochs_phase2=epochs)
-        init, table = p["phase1"] / "best.pt", p["audit"] / "reweighting"
-        if not init.is_file() or not table.exists():
-            sys.exit(f"Error: {init} or {table} is missing; run `python benchmarks/demo_seeds.py "
+        first, table = p["phase1"] / "summary.json", p["audit"] / "reweighting"
+        if not first.is_file() or not table.exists():
+            sys.exit(f"Error: {first} or {table} is missing; run `python benchmarks/demo_seeds.py "
                      f"--work {work} --seeds {seed}` first")
+        init = json.loads(first.read_text())["best_checkpoint"]  # what the demo's phase 2 starts from
         out = work / "schedule" / f"p2_s{seed}_lr{lr:g}_e{cfg.epochs_phase2}"
-        train_cfg = phase2_config(cfg, p, str(init), str(table), out=out)
+        train_cfg = phase2_config(cfg, p, init, str(table), out=out)
     summary = out / "summary.json"
     if not (reuse and summary.is_file()):
         T.train(train_cfg)

@@ -333,14 +333,6 @@ def _phase2(cfg: AblateConfig, seed: int, out: Path, init: str, variant: Variant
     return s, starts
 
 
-def _fold_run(train_config: dict) -> str:
-    """One whole fold model of an out-of-fold audit (``audit_folds`` with a trainable
-    backbone): a ``bddoia train`` run of the phase-1 recipe on the other folds."""
-    from pipelines.train import TrainConfig, train
-
-    return train(TrainConfig.from_mapping(train_config, "fold run")).best_checkpoint
-
-
 def _evaluate(cfg: AblateConfig, checkpoint: str) -> tuple[dict, pd.DataFrame]:
     from pipelines.evaluate import evaluate
 
@@ -380,6 +372,7 @@ def run_ablation(cfg: AblateConfig, log: Callable[[str], None] = print) -> Ablat
         write_parquet,
     )
     from pipelines import audit as A
+    from pipelines.train import fold_run
 
     cfg.validate()
     t_all = time.perf_counter()
@@ -406,7 +399,7 @@ def run_ablation(cfg: AblateConfig, log: Callable[[str], None] = print) -> Ablat
             splits=("train", "val"), augment=needs_ag, cache_dir=cfg.cache_dir,
             rules=A.AuditRules(augment_max=cfg.augment_max, mislabeled_mass=cfg.mislabeled_mass),
             folds=cfg.audit_folds, force=True),
-            train_run=_fold_run)
+            train_run=fold_run)
         if seed == 0 and len(cfg.lr_phase2) > 1:
             lr_used = _choose_lr(cfg, sd, s1.best_checkpoint, ar.files, log)
         for v in variants:

@@ -392,6 +392,13 @@ def _reaudit(model, mcfg, label_map, train_d, props_t, base_src, val_pred, out_d
 
 
 # ----------------------------------------------------------------------------- train
+def fold_run(train_config: dict) -> str:
+    """One whole fold model of an out-of-fold audit with a trainable backbone (the
+    ``train_run`` of :func:`pipelines.audit.run_audit`): a ``bddoia train`` run of the audited
+    recipe on the other folds; returns its best checkpoint."""
+    return train(TrainConfig.from_mapping(train_config, "fold run")).best_checkpoint
+
+
 def train(config: TrainConfig, *, on_epoch=None, on_start=None) -> RunSummary:
     """Train one run (see the module docstring), holding ``out``'s lock on rank 0.
 

@@ -26,13 +26,6 @@ from bddoia_tools.progress import progress, result
 from bddoia_tools.schema import SPLITS
 
 
-def _train_run(train_config: dict) -> str:
-    """One whole fold model for ``--folds`` with a trainable backbone: ``bddoia train``."""
-    from pipelines.train import TrainConfig, train  # lazy: torch
-
-    return train(TrainConfig.from_mapping(train_config, "fold run")).best_checkpoint
-
-
 @click.command("audit")
 @click.option("--checkpoint", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Phase-1 checkpoint (.pt from `bddoia train`, EDL head).")
@@ -112,6 +105,7 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
     if splits_dir is None:
         raise click.UsageError("SPLITS_DIR is required (the folder of train/val/test.parquet)")
     from pipelines.audit import AuditConfig, AuditRules, run_audit  # lazy: torch, cv2
+    from pipelines.train import fold_run  # --folds with a trainable backbone
     from reports.db import build_database  # lazy: duckdb
 
     rules = AuditRules(scope=scope, u_threshold=u_threshold, h_threshold=h_threshold,
@@ -122,7 +116,7 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
                          clean_report=clean_report, cache_dir=cache_dir, batch_size=batch_size,
                          device=device, force=force, predictions=predictions)
     res = run_audit(config, progress=progress, say=echo_err,
-                    train_run=_train_run)
+                    train_run=fold_run)
     database = build_database(out)
     r = res.rows
     for note in res.notices:
