@@ -1,7 +1,7 @@
 """Atomic file writes and this toolkit's temp files: the lowest layer every writer uses.
 
-A file is written to a temp file beside it (``.<name>.<pid>.<random>.bddoia-tmp``) and renamed
-onto its path only when complete; :func:`sweep_stale_temps` removes temps of dead runs. OS
+A file is written to a temp file beside it (``.<name>.<pid>.h<host>.<random>.bddoia-tmp``) and
+renamed onto its path only when complete; :func:`sweep_stale_temps` removes temps of dead runs. OS
 errors become :class:`~bddoia_tools.errors.OutputError` with what to do. Re-exported by
 :mod:`bddoia_tools.tables`.
 """
@@ -9,11 +9,14 @@ errors become :class:`~bddoia_tools.errors.OutputError` with what to do. Re-expo
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
 import shutil
+import socket
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +24,28 @@ import numpy as np
 
 from bddoia_tools.errors import BddoiaError, OutputError, describe_os_error, non_utf8_path_error
 
-#: Every temp file this toolkit writes ends so: ``.<name>.<pid>.<random>.bddoia-tmp``, beside
-#: its output. The pid lets :func:`sweep_stale_temps` tell a dead run's temp from a live one's.
+#: Every temp file this toolkit writes ends so: ``.<name>.<pid>.h<host>.<random>.bddoia-tmp``,
+#: beside its output. The pid lets :func:`sweep_stale_temps` tell a dead run's temp from a live
+#: one's; ``<host>`` (8 hex digits of the host name's hash) says whose pid it is, so a folder
+#: shared between machines (NFS) never loses another machine's temp to this one's pid check.
 TEMP_SUFFIX = ".bddoia-tmp"
-#: (A DuckDB file built in such a temp may leave its ``<temp>.wal`` beside it.)
-_TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)\.[A-Za-z0-9_]+" + re.escape(TEMP_SUFFIX)
-                      + r"(\.wal)?$")
+#: (A DuckDB file built in such a temp may leave its ``<temp>.wal`` beside it. Temps written
+#: before the host tag existed have none: they are treated as this host's.)
+_TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)(?:\.h(?P<host>[0-9a-f]{8}))?\.[A-Za-z0-9_]+"
+                      + re.escape(TEMP_SUFFIX) + r"(\.wal)?$")
+#: Another host's temp is removed only when it has not changed for this long (its writer's pid
+#: cannot be asked from here; no write of this toolkit takes a day).
+FOREIGN_TEMP_AGE_S = 24 * 3600.0
+
+
+def host_tag() -> str:
+    """8 hex digits naming this machine in temp names (a hash of its host name)."""
+    return hashlib.blake2b(socket.gethostname().encode("utf-8", "replace"),
+                           digest_size=4).hexdigest()
+
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}.{os.getpid()}.h{host_tag()}."
 
 
 def _writable_name(path: str | Path) -> Path:
@@ -48,7 +67,7 @@ def new_temp(path: str | Path) -> Path:
     path = _writable_name(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TEMP_SUFFIX,
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=TEMP_SUFFIX,
                                    dir=path.parent)
     except OSError as exc:
         raise OutputError(describe_os_error(exc, exc.filename or path.parent)) from exc
@@ -66,7 +85,7 @@ def new_temp_dir(path: str | Path) -> Path:
     path = _writable_name(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TEMP_SUFFIX,
+        return Path(tempfile.mkdtemp(prefix=_temp_prefix(path), suffix=TEMP_SUFFIX,
                                      dir=path.parent))
     except OSError as exc:  # named by the output, not by the temp's random name
         raise OutputError(describe_os_error(exc, path)) from exc
@@ -82,13 +101,15 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def sweep_stale_temps(folder: str | Path) -> list[Path]:
+def sweep_stale_temps(folder: str | Path, *, now: float | None = None) -> list[Path]:
     """Remove this toolkit's temp files (and temp folders, with what they hold) in ``folder``
     (not below it) whose writer is dead.
 
-    A run killed by SIGKILL leaves ``.<name>.<pid>.<random>.bddoia-tmp`` behind; the next run
-    into the same folder calls this while it holds the folder's lock. A temp of a live process,
-    and every file not named like this toolkit's temps, is kept.
+    A run killed by SIGKILL leaves ``.<name>.<pid>.h<host>.<random>.bddoia-tmp`` behind; the next
+    run into the same folder calls this while it holds the folder's lock. A temp of a live
+    process, and every file not named like this toolkit's temps, is kept. A temp of another
+    host (a folder shared over the network) is kept unless it is older than
+    :data:`FOREIGN_TEMP_AGE_S` (``now``: the clock to compare with, for tests).
 
     Returns:
         The removed paths, sorted.
@@ -99,14 +120,23 @@ def sweep_stale_temps(folder: str | Path) -> list[Path]:
         entries = sorted(os.scandir(folder), key=lambda e: e.name)
     except (FileNotFoundError, NotADirectoryError):
         return removed
+    mine = host_tag()
     for e in entries:
         m = _TEMP_RE.match(e.name)
         is_dir = e.is_dir(follow_symlinks=False)
         if m is None or not (is_dir or e.is_file(follow_symlinks=False)):
             continue
-        pid = int(m["pid"])
-        if pid > 0 and _pid_alive(pid):
-            continue
+        if m["host"] is not None and m["host"] != mine:
+            try:  # its pid means nothing here: only its age can say it is dead
+                age = (time.time() if now is None else now) - e.stat(follow_symlinks=False).st_mtime
+            except FileNotFoundError:
+                continue
+            if age < FOREIGN_TEMP_AGE_S:
+                continue
+        else:
+            pid = int(m["pid"])
+            if pid > 0 and _pid_alive(pid):
+                continue
         with contextlib.suppress(FileNotFoundError):
             if is_dir:  # a whole output built in a temp folder (new_temp_dir)
                 shutil.rmtree(e.path)

@@ -9,6 +9,7 @@ import sys
 
 from click.testing import CliRunner
 
+from bddoia_tools.atomic import FOREIGN_TEMP_AGE_S, host_tag, new_temp_dir
 from bddoia_tools.cli import cli
 from bddoia_tools.tables import TEMP_SUFFIX, new_temp, sweep_stale_temps
 
@@ -19,10 +20,35 @@ def _dead_pid() -> int:
     return int(done.stdout)
 
 
-def test_temp_names_carry_name_and_pid(tmp_path):
+def test_temp_names_carry_name_pid_and_host(tmp_path):
     t = new_temp(tmp_path / "manifest.parquet")
     assert t.parent == tmp_path and t.exists()
-    assert t.name.startswith(f".manifest.parquet.{os.getpid()}.") and t.name.endswith(TEMP_SUFFIX)
+    assert t.name.startswith(f".manifest.parquet.{os.getpid()}.h{host_tag()}.")
+    assert t.name.endswith(TEMP_SUFFIX)
+    d = new_temp_dir(tmp_path / "report")
+    assert d.is_dir() and d.name.startswith(f".report.{os.getpid()}.h{host_tag()}.")
+    assert sweep_stale_temps(tmp_path) == []  # both are this live process's
+
+
+def test_another_hosts_temp_is_kept_until_it_is_a_day_old(tmp_path):
+    # a folder shared over NFS: the other machine's pid cannot be asked from here, so its
+    # in-flight temp must survive this machine's sweep even when that pid is dead here
+    other = "0000beef" if host_tag() != "0000beef" else "0000cafe"
+    dead = _dead_pid()
+    theirs = tmp_path / f".manifest.parquet.{dead}.h{other}.ab12_x{TEMP_SUFFIX}"
+    theirs_dir = tmp_path / f".report.{dead}.h{other}.cd34{TEMP_SUFFIX}"
+    mine_dead = tmp_path / f".train.parquet.{dead}.h{host_tag()}.ef56{TEMP_SUFFIX}"
+    theirs.write_bytes(b"x")
+    theirs_dir.mkdir()
+    (theirs_dir / "index.html").write_bytes(b"x")
+    mine_dead.write_bytes(b"x")
+    assert sweep_stale_temps(tmp_path) == [mine_dead]  # this host's dead pid: removed
+    assert theirs.exists() and theirs_dir.exists()
+    later = theirs.stat().st_mtime + FOREIGN_TEMP_AGE_S - 60
+    assert sweep_stale_temps(tmp_path, now=later) == []
+    much_later = theirs.stat().st_mtime + FOREIGN_TEMP_AGE_S + 60
+    assert sweep_stale_temps(tmp_path, now=much_later) == sorted([theirs, theirs_dir])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_sweep_removes_only_dead_runs_temps(tmp_path):
