@@ -26,6 +26,12 @@ features): the same table and CI, with the labels a user cannot see. Nothing is 
 best epochs, thresholds and lr stay chosen on the (noisy) val split. ``--rescore-clean-test``
 does only this, on the ablation already in ``WORK/noisy/ablate`` (or ``--ablate-dir``).
 
+``--oracle`` (after a noisy ablation, on ``WORK/noisy/ablate`` or ``--ablate-dir``) measures the
+benchmark's headroom (:func:`oracle`): from each seed's phase 1, the control's fine-tune with
+the planted train errors at weight 0 (RW with a perfect detector) and on the corrected train
+labels, plus phase 1 itself on the corrected labels; each against the control on both test
+labelings. If the perfect detector does not clear the bar, no RW table can.
+
 Bar (issue 13): on the noisy set "all" beats the control on action F1all with the CI's lower
 bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS for both
 test labelings of the noisy set; it never tunes on test.
@@ -62,10 +68,11 @@ def prepare(work: Path, name: str, n: int, size: str, seed: int) -> Path:
     return splits
 
 
-def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
-    """``splits``' sibling ``splits_clean_test/``: train and val as they are, test with every
-    planted label error of ``synth/truth.json`` undone (matched by file name, since ``bddoia
-    splits`` re-splits records). Returns the folder and the number of test images changed."""
+def _relabel(splits: Path, synth: Path, split: str, dest: Path) -> tuple[Path, int]:
+    """A copy of ``splits`` in ``dest`` whose ``split`` labels have every planted label error of
+    ``synth/truth.json`` undone (matched by file name, since ``bddoia splits`` re-splits
+    records); the other splits are copied as they are. Returns the folder and the number of
+    ``split`` images changed."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -73,11 +80,11 @@ def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
 
     truth = json.loads((synth / "truth.json").read_text())
     clean = {e["file_name"]: e["clean"] for e in truth.get("label_noise", [])}
-    dest = splits.parent / "splits_clean_test"
     dest.mkdir(exist_ok=True)
-    for name in ("train.parquet", "val.parquet"):
-        (dest / name).write_bytes((splits / name).read_bytes())
-    t = pq.read_table(splits / "test.parquet")
+    for name in ("train", "val", "test"):
+        if name != split:
+            (dest / f"{name}.parquet").write_bytes((splits / f"{name}.parquet").read_bytes())
+    t = pq.read_table(splits / f"{split}.parquet")
     names = t.column("file_name").to_pylist()
     acts, reas = t.column("actions").to_pylist(), t.column("reasons").to_pylist()
     changed = 0
@@ -90,8 +97,137 @@ def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
                      pa.array(acts, type=t.schema.field("actions").type))
     t = t.set_column(t.schema.get_field_index("reasons"), t.schema.field("reasons"),
                      pa.array(reas, type=t.schema.field("reasons").type))
-    pq.write_table(t, dest / "test.parquet")
+    pq.write_table(t, dest / f"{split}.parquet")
     return dest, changed
+
+
+def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
+    """``splits``' sibling ``splits_clean_test/``: train and val as they are, test with every
+    planted label error of ``synth/truth.json`` undone (:func:`_relabel`)."""
+    return _relabel(splits, synth, "test", splits.parent / "splits_clean_test")
+
+
+#: The oracle runs of ``--oracle`` (what phase 2 could gain if the label errors were known).
+ORACLES = {
+    "oracle_rw": "RW oracle: planted errors weight 0",
+    "oracle_labels": "fine-tune on clean train labels",
+}
+#: ``--oracle``'s reference: phase 1 itself trained on clean train labels (what the noise costs).
+PHASE1_CLEAN = "oracle_phase1_clean"
+
+
+def oracle(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> str:
+    """Headroom of the noisy benchmark: from each seed's phase-1 weights of the ablation in
+    ``ablate_out``, with its phase-2 lr and epochs, train
+
+    - ``oracle_rw``: the control's fine-tune with a reweighting table that gives every planted
+      mislabeled train image weight 0 and the others the same weight (mean 1), i.e. RW with a
+      perfect label-error detector;
+    - ``oracle_labels``: the control's fine-tune on train labels with every planted error
+      undone (the labels a curator who fixed all of them would train on);
+    - ``oracle_phase1_clean``: phase 1 itself (same seed, epochs and lr) on those clean labels,
+      compared with the noisy phase 1: what the label noise costs the model at all;
+
+    then score both, and the ablation's control and "all" runs, on the noisy and on the clean
+    test labels, and print each minus the control (paired bootstrap CI over test images, the
+    seeds paired). Best epochs are chosen on the noisy val split, as in the ablation. If these
+    upper bounds do not clear the bar, no label-error detector can make RW clear it here.
+    """
+    import dataclasses
+
+    import numpy as np
+    import pandas as pd
+
+    from bddoia_tools.tables import write_parquet
+    from pipelines.ablate import (
+        PHASE1,
+        AblateConfig,
+        _evaluate,
+        _phase1,
+        _train_cfg,
+        paired_bootstrap,
+    )
+    from pipelines.train import train
+
+    conf = json.loads((ablate_out / "config.json").read_text())
+    lr = float(conf["lr_phase2_used"])
+    fields = {f.name for f in dataclasses.fields(AblateConfig)}
+    kw = {k: v for k, v in conf.items() if k in fields}
+    for k in ("splits_dir", "out", "boxes", "cache_dir"):
+        kw[k] = None if kw.get(k) is None else Path(kw[k])
+    kw["image_size"] = tuple(kw["image_size"])
+    kw["variants"] = tuple(kw["variants"])
+    kw["lr_phase2"] = tuple(kw["lr_phase2"])
+    cfg = AblateConfig(**{**kw, "splits_dir": splits})
+    if cfg.cache_dir is None:  # the ablation's default feature cache, also for the copies
+        cfg = dataclasses.replace(cfg, cache_dir=splits.parent / "feature_cache")
+    train_clean, n_train = _relabel(splits, synth, "train", splits.parent / "splits_clean_train")
+    test_clean, n_test = clean_test_splits(splits, synth)
+    truth = json.loads((synth / "truth.json").read_text())
+    bad = {e["file_name"] for e in truth.get("label_noise", [])}
+    tr = pd.read_parquet(splits / "train.parquet", columns=["file_name"])
+    is_bad = tr["file_name"].astype(str).isin(bad).to_numpy()
+    w = np.where(is_bad, 0.0, len(tr) / max(1, int((~is_bad).sum())))
+    rw = pd.DataFrame({"split": "train", "file_name": tr["file_name"].astype(str),
+                       "weight": w.astype(np.float32),
+                       "rule": np.where(is_bad, "oracle_mislabeled", "oracle_clean"),
+                       "evidence": "synth truth.json"})
+    scores: dict[str, dict[str, dict[int, np.ndarray]]] = {"noisy": {}, "clean": {}}
+    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*") if p.is_dir())
+    for seed in seeds:
+        sd = ablate_out / f"seed{seed}"
+        init = json.loads((sd / "phase1" / "summary.json").read_text())["best_checkpoint"]
+        rw_path = sd / "oracle_rw_table.parquet"
+        write_parquet(rw_path, rw)
+        runs = {PHASE1: init}
+        t0 = time.perf_counter()
+        s1 = _phase1(dataclasses.replace(cfg, splits_dir=train_clean), seed, sd / PHASE1_CLEAN)
+        runs[PHASE1_CLEAN] = s1.best_checkpoint
+        print(f"  seed {seed}: {PHASE1_CLEAN} best epoch {s1.best_epoch} "
+              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        for name in ("control", "all"):
+            if (sd / name / "summary.json").is_file():
+                runs[name] = json.loads((sd / name / "summary.json").read_text())["best_checkpoint"]
+        for name in ORACLES:
+            t0 = time.perf_counter()
+            c = cfg if name == "oracle_rw" else dataclasses.replace(cfg, splits_dir=train_clean)
+            extra = {"reweight": str(rw_path)} if name == "oracle_rw" else {}
+            s = train(_train_cfg(c, seed, sd / name, phase=2, init=init, epochs=cfg.epochs_phase2,
+                                 lr=lr, lr_step=cfg.epochs_phase2, patience=cfg.epochs_phase2,
+                                 **extra))
+            runs[name] = s.best_checkpoint
+            print(f"  seed {seed}: {name} best epoch {s.best_epoch} "
+                  f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        for labels, d in (("noisy", splits), ("clean", test_clean)):
+            for name, ckpt in runs.items():
+                _, img = _evaluate(dataclasses.replace(cfg, splits_dir=d), ckpt)
+                img = img.sort_values("file_name", kind="stable")
+                scores[labels].setdefault(name, {})[seed] = img["action_f1"].to_numpy(float)
+    lines = [f"Oracle headroom ({len(seeds)} seeds; phase-2 lr {lr:g}, {cfg.epochs_phase2} epochs "
+             f"from each seed's phase 1; {int(is_bad.sum())} planted train errors, "
+             f"{n_train} train and {n_test} test images relabelled): action F1all, mean over "
+             "seeds, and minus the control with a paired bootstrap 95 % CI"]
+    for labels in ("noisy", "clean"):
+        sc = scores[labels]
+        lines.append(f"  {labels} test labels:")
+        ctrl = np.stack([sc["control"][s] for s in seeds])
+        for name in ("control", "all", *ORACLES):
+            if name not in sc:
+                continue
+            v = np.stack([sc[name][s] for s in seeds])
+            row = f"    {name:14s} {v.mean():.3f}"
+            if name != "control":
+                d, lo, hi = paired_bootstrap(v, ctrl, n_boot)
+                row += f"   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+                row += "   " + ORACLES.get(name, "AG+SP+RW, the audit's tables")
+            lines.append(row)
+        p1 = np.stack([sc[PHASE1][s] for s in seeds])
+        p1c = np.stack([sc[PHASE1_CLEAN][s] for s in seeds])
+        d, lo, hi = paired_bootstrap(p1c, p1, n_boot)
+        lines.append(f"    {'phase 1':14s} {p1.mean():.3f}   (noisy train labels)")
+        lines.append(f"    {'phase 1 clean':14s} {p1c.mean():.3f}   {d:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+                     "   phase 1 on clean train labels minus phase 1 (what the noise costs)")
+    return "\n".join(lines)
 
 
 def rescore_clean_test(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> str:
@@ -221,6 +357,10 @@ def main() -> None:
     ap.add_argument("--out-name", default=None, help="--rw-only: folder under WORK/noisy")
     ap.add_argument("--rescore-clean-test", action="store_true",
                     help="only score the noisy ablation's checkpoints again on clean test labels")
+    ap.add_argument("--oracle", action="store_true",
+                    help="after a noisy ablation: phase 2 with a perfect label-error detector "
+                    "(planted errors weight 0) and on clean train labels, from the same phase 1, "
+                    "against the control (the benchmark's headroom)")
     ap.add_argument("--ablate-dir", type=Path, default=None,
                     help="--rescore-clean-test: the ablation folder (default WORK/noisy/ablate)")
     ap.add_argument("--data-seed", type=int, default=0, help="synth seed of the data sets (another "
@@ -233,6 +373,11 @@ def main() -> None:
         splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
         print(rescore_clean_test(a.ablate_dir or a.work / "noisy" / "ablate", splits,
                                  a.work / "noisy" / "synth"))
+        return
+    if a.oracle:
+        splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
+        print(oracle(a.ablate_dir or a.work / "noisy" / "ablate", splits,
+                     a.work / "noisy" / "synth"))
         return
     if a.rw_only:
         splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
