@@ -15,8 +15,10 @@ the folds read), for
 and prints, per configuration, the seconds of one epoch of the main run's training on all the
 rows (the baseline: what a run with ``--folds 0`` pays per epoch), the seconds of the K-fold
 cross-fit in one process and in the worker processes the audit uses (the fold models side by
-side, one torch thread each), their speed-up, whether both gave identical scores, and the target
-(K = 5 in under a minute). Labels are drawn at
+side, one torch thread each), their speed-up, whether both gave identical scores, the
+*matmul floor* (:func:`matmul_floor`: the local net's two matrix products of every fold batch,
+timed alone, over the workers: no fold training on this CPU can be faster at these settings),
+and the target (K = 5 in under a minute). Labels are drawn at
 fixed rates (actions common, explanations rare); the time does not depend on them.
 
     python benchmarks/bench_folds.py                        # K 5, 16,082 rows, 10 epochs
@@ -26,6 +28,7 @@ fixed rates (actions common, explanations rare); the time does not depend on the
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -95,6 +98,40 @@ def make_model_factory(channels: int, box_dim: int, hidden: int, grid, image_siz
     return make
 
 
+def matmul_floor(name: str, rows: int, k: int, epochs: int, batch: int, workers: int,
+                 boxes: int = 20, reps: int = 200) -> float:
+    """Seconds the K-fold training needs for the local net's two matrix products alone.
+
+    Each training batch multiplies its ``batch x boxes`` box rows ``(box_dim + 4)``-wide by the
+    local net's weight (forward) and the output gradient back onto the same rows (the weight's
+    gradient; the features need none). Timed on one torch thread, best of three rounds of
+    ``reps``, times the batches of K fold models x ``epochs`` on ``(K - 1) / K`` of the rows,
+    divided by ``workers``: a lower bound of the fold training on this CPU at these settings
+    (everything else — the other layers, Adam, the loss — comes on top).
+    """
+    import torch
+
+    _, box_dim, hidden = CONFIGS[name]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        x = torch.randn(batch * boxes, box_dim + 4)
+        w = torch.randn(hidden, box_dim + 4)
+        g = torch.randn(batch * boxes, hidden)
+        for _ in range(10):
+            x @ w.t(), g.t() @ x
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                x @ w.t(), g.t() @ x
+            best = min(best, (time.perf_counter() - t0) / reps)
+    finally:
+        torch.set_num_threads(threads)
+    batches = math.ceil(rows * (k - 1) / k / batch) * k * epochs
+    return best * batches / max(1, workers)
+
+
 def run(name: str, rows: int, k: int, epochs: int, batch: int, seed: int,
         workers: int | None) -> dict:
     import torch
@@ -131,6 +168,7 @@ def run(name: str, rows: int, k: int, epochs: int, batch: int, seed: int,
         out[f"{tag}_alpha"] = cf.alpha
     out["same"] = bool(np.array_equal(out.pop("one_process_alpha"), out.pop("workers_alpha")))
     out["n_workers"] = CF.fold_workers(k) if workers is None else min(workers, k)
+    out["floor_s"] = matmul_floor(name, rows, k, epochs, batch, out["n_workers"])
     return out
 
 
@@ -154,7 +192,7 @@ def main(argv=None) -> None:
     print(f"load average {os.getloadavg()[0]:.1f}; torch {a.threads} thread(s)")
     head = (f"{'model':6s} {'rows':>6s} {'K':>2s} {'epochs':>6s} {'batch':>5s} "
             f"{'1 epoch (s)':>11s} {'K folds, 1 proc (s)':>19s} {'K folds, N procs (s)':>21s} "
-            f"{'speed-up':>8s} {'same':>4s}  target")
+            f"{'speed-up':>8s} {'same':>4s} {'matmul floor (s)':>16s}  target")
     print(head)
     print("-" * len(head))
     for name in a.models.split(","):
@@ -164,11 +202,13 @@ def main(argv=None) -> None:
         print(f"{r['model']:6s} {r['rows']:6d} {r['k']:2d} {r['epochs']:6d} {r['batch']:5d} "
               f"{r['one_epoch_s']:11.1f} {r['one_process_s']:19.1f} {procs:>21s} "
               f"{r['one_process_s'] / r['workers_s']:7.2f}x {'yes' if r['same'] else 'NO':>4s}"
-              f"  < 60 s: {ok}", flush=True)
+              f" {r['floor_s']:16.1f}  < 60 s: {ok}", flush=True)
     print("1 epoch: the main run's training on all rows (one process); K folds x E epochs on "
           "(K-1)/K of the rows each is about E x (K-1) epochs, plus scoring. N procs: fold "
           "models side by side (one torch thread each, the features memory-mapped); same: "
-          "identical scores either way.")
+          "identical scores either way. Matmul floor: the local net's forward and weight-gradient "
+          "products alone, timed on one thread, for every batch of the K folds, divided by the N "
+          "procs: the fold training cannot be faster on this CPU at these settings.")
 
 
 if __name__ == "__main__":
