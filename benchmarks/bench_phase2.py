@@ -297,6 +297,7 @@ def rw_only(a, splits: Path, out: Path) -> None:
     """Phase 1 and its audit per seed (no phase 2): the RW weights of the planted errors."""
     from pipelines import audit as A
     from pipelines.ablate import AblateConfig, _phase1
+    from pipelines.train import fold_run
 
     cfg = AblateConfig(splits_dir=splits, out=out, seeds=a.seeds, image_size=(160, 96),
                        hidden=a.hidden, freeze_backbone=not a.trainable,
@@ -313,7 +314,8 @@ def rw_only(a, splits: Path, out: Path) -> None:
         best = s1["best_checkpoint"] if isinstance(s1, dict) else s1.best_checkpoint
         A.run_audit(A.AuditConfig(checkpoint=Path(best), splits_dir=splits,
                                   out=out / f"seed{seed}" / audit_name, splits=("train", "val"),
-                                  augment=False, folds=a.folds, rules=rules, force=True))
+                                  augment=False, folds=a.folds, rules=rules, force=True),
+                    train_run=fold_run)  # --trainable --folds: whole fold models
         print(f"  seed {seed}: phase 1 + audit {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
     print(f"RW of the planted mislabeled train images (phase 1 {a.epochs} epochs, audit folds "
