@@ -68,18 +68,27 @@ def prepare(work: Path, name: str, n: int, size: str, seed: int) -> Path:
     return splits
 
 
-def _relabel(splits: Path, synth: Path, split: str, dest: Path) -> tuple[Path, int]:
-    """A copy of ``splits`` in ``dest`` whose ``split`` labels have every planted label error of
-    ``synth/truth.json`` undone (matched by file name, since ``bddoia splits`` re-splits
-    records); the other splits are copied as they are. Returns the folder and the number of
-    ``split`` images changed."""
+def planted_clean_labels(synth: Path) -> dict[str, list[int]]:
+    """The true 25 labels of every image with a planted label error (``load_truth``'s
+    ``clean``), by file name."""
+    from bddoia_tools.synth import load_truth
+
+    t = load_truth(synth)
+    return {str(f): list(c) for f, c in zip(t["file_name"], t["clean"], strict=True)
+            if c is not None}
+
+
+def _relabel(splits: Path, clean: dict[str, list[int]], split: str,
+             dest: Path) -> tuple[Path, int]:
+    """A copy of ``splits`` in ``dest`` whose ``split`` labels are ``clean``'s where it lists
+    the image (matched by file name, since ``bddoia splits`` re-splits records); the other
+    splits are copied as they are. Returns the folder and the number of ``split`` images
+    changed."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from bddoia_tools.labels import N_ACTIONS
 
-    truth = json.loads((synth / "truth.json").read_text())
-    clean = {e["file_name"]: e["clean"] for e in truth.get("label_noise", [])}
     dest.mkdir(exist_ok=True)
     for name in ("train", "val", "test"):
         if name != split:
@@ -101,10 +110,10 @@ def _relabel(splits: Path, synth: Path, split: str, dest: Path) -> tuple[Path, i
     return dest, changed
 
 
-def clean_test_splits(splits: Path, synth: Path) -> tuple[Path, int]:
+def clean_test_splits(splits: Path, clean: dict[str, list[int]]) -> tuple[Path, int]:
     """``splits``' sibling ``splits_clean_test/``: train and val as they are, test with every
-    planted label error of ``synth/truth.json`` undone (:func:`_relabel`)."""
-    return _relabel(splits, synth, "test", splits.parent / "splits_clean_test")
+    planted label error undone (``clean``: :func:`planted_clean_labels`)."""
+    return _relabel(splits, clean, "test", splits.parent / "splits_clean_test")
 
 
 #: The oracle runs of ``--oracle`` (what phase 2 could gain if the label errors were known).
@@ -151,22 +160,13 @@ def oracle(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> s
 
     conf = json.loads((ablate_out / "config.json").read_text())
     lr = float(conf["lr_phase2_used"])
-    fields = {f.name for f in dataclasses.fields(AblateConfig)}
-    kw = {k: v for k, v in conf.items() if k in fields}
-    for k in ("splits_dir", "out", "boxes", "cache_dir"):
-        kw[k] = None if kw.get(k) is None else Path(kw[k])
-    kw["image_size"] = tuple(kw["image_size"])
-    kw["variants"] = tuple(kw["variants"])
-    kw["lr_phase2"] = tuple(kw["lr_phase2"])
-    cfg = AblateConfig(**{**kw, "splits_dir": splits})
-    if cfg.cache_dir is None:  # the ablation's default feature cache, also for the copies
-        cfg = dataclasses.replace(cfg, cache_dir=splits.parent / "feature_cache")
-    train_clean, n_train = _relabel(splits, synth, "train", splits.parent / "splits_clean_train")
-    test_clean, n_test = clean_test_splits(splits, synth)
-    truth = json.loads((synth / "truth.json").read_text())
-    bad = {e["file_name"] for e in truth.get("label_noise", [])}
+    # the copies below sit beside ``splits``, so they share its default feature/image cache
+    cfg = dataclasses.replace(AblateConfig.from_dict(conf), splits_dir=splits)
+    clean = planted_clean_labels(synth)
+    train_clean, n_train = _relabel(splits, clean, "train", splits.parent / "splits_clean_train")
+    test_clean, n_test = clean_test_splits(splits, clean)
     tr = pd.read_parquet(splits / "train.parquet", columns=["file_name"])
-    is_bad = tr["file_name"].astype(str).isin(bad).to_numpy()
+    is_bad = tr["file_name"].astype(str).isin(set(clean)).to_numpy()
     w = np.where(is_bad, 0.0, len(tr) / max(1, int((~is_bad).sum())))
     rw = pd.DataFrame({"split": "train", "file_name": tr["file_name"].astype(str),
                        "weight": w.astype(np.float32),
@@ -233,19 +233,31 @@ def oracle(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> s
 def rescore_clean_test(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> str:
     """The ablation's table and CI again, every run's best checkpoint scored on clean test
     labels (:func:`clean_test_splits`); returns the printed text."""
+    from dataclasses import replace
+
     import pandas as pd
 
-    from pipelines.ablate import PHASE1, AblateConfig, _evaluate, format_tables, summarise
+    from pipelines.ablate import (
+        PHASE1,
+        VARIANTS,
+        AblateConfig,
+        _evaluate,
+        format_tables,
+        summarise,
+    )
 
-    dest, changed = clean_test_splits(splits, synth)
-    cfg = AblateConfig(splits_dir=dest, out=ablate_out)
+    dest, changed = clean_test_splits(splits, planted_clean_labels(synth))
+    cfg = replace(AblateConfig.from_dict(json.loads((ablate_out / "config.json").read_text())),
+                  splits_dir=dest)
     rows, images = [], []
     for sd in sorted(ablate_out.glob("seed*")):
         seed = int(sd.name[4:])
-        for run in sorted(p for p in sd.iterdir() if (p / "summary.json").is_file()):
+        # the ablation's own runs (not lr_search_* or --oracle runs beside them)
+        for run in sorted(p for p in sd.iterdir() if (p.name == PHASE1 or p.name in VARIANTS)
+                          and (p / "summary.json").is_file()):
             best = json.loads((run / "summary.json").read_text())["best_checkpoint"]
             metrics, img = _evaluate(cfg, best)
-            variant = PHASE1 if run.name == "phase1" else run.name
+            variant = run.name
             rows.append({"variant": variant, "seed": seed, **metrics})
             images.append(img.assign(variant=variant, seed=seed))
     summary = summarise(pd.DataFrame(rows), pd.concat(images, ignore_index=True), n_boot)

@@ -23,7 +23,7 @@ import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +127,19 @@ class AblateConfig:
         """The control first, then the asked variants in the registry's order."""
         asked = set(self.variants) | {"control"}
         return [v for v in VARIANTS if v in asked]
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AblateConfig:
+        """The config of a saved ``config.json`` (:meth:`to_dict`'s inverse; keys that are not
+        fields, such as ``lr_phase2_used``, are ignored)."""
+        kw = {f.name: d[f.name] for f in fields(cls) if f.name in d}
+        for k in ("splits_dir", "out", "boxes", "cache_dir"):
+            if k in kw:
+                kw[k] = None if kw[k] is None else Path(kw[k])
+        for k in ("image_size", "variants", "lr_phase2"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -78,6 +78,17 @@ def test_config_validation():
         "control", "rw", "all"]
 
 
+def test_config_round_trips_through_its_json(tmp_path):
+    from pipelines.ablate import AblateConfig
+
+    cfg = AblateConfig(tmp_path / "s", tmp_path / "o", variants=("all",), image_size=(96, 64),
+                       lr_phase2=(1e-4, 5e-4), boxes=tmp_path / "b.parquet", audit_folds=3)
+    saved = json.loads(json.dumps({**cfg.to_dict(), "lr_phase2_used": 5e-4}))
+    assert AblateConfig.from_dict(saved) == cfg
+    assert AblateConfig.from_dict(json.loads(json.dumps(AblateConfig(Path("s"), Path("o"))
+                                                        .to_dict()))).cache_dir is None
+
+
 @pytest.fixture(scope="module")
 def small_ablation(tmp_path_factory):
     from test_train import make_toy
