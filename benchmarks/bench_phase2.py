@@ -31,6 +31,8 @@ benchmark's headroom (:func:`oracle`): from each seed's phase 1, the control's f
 the planted train errors at weight 0 (RW with a perfect detector) and on the corrected train
 labels, plus phase 1 itself on the corrected labels; each against the control on both test
 labelings. If the perfect detector does not clear the bar, no RW table can.
+``--flag-precision`` (same folder, ``--audit-name``) asks whether flipping the labels RW's flag
+contradicts would do better: their precision against the planted truth (nothing is trained).
 
 Bar (issue 13): on the noisy set "all" beats the control on action F1all with the CI's lower
 bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS for both
@@ -230,6 +232,47 @@ def oracle(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> s
     return "\n".join(lines)
 
 
+def flag_precision(ablate_out: Path, synth: Path, audit_name: str = "audit",
+                   levels: tuple[float, ...] = (0.9, 0.95, 0.98)) -> str:
+    """Would relabelling by the audit fix the noise? Per seed and level, the train action
+    labels RW's flag reads as confidently contradicted (:func:`confident_contradiction` at
+    ``level``, the rule behind ``mislabeled_down``), how many of them the planted truth says
+    are wrong, and the net change in wrong action labels if each flagged one were flipped to
+    the model's side (errors fixed minus correct labels made wrong). Reads each seed's audit
+    (``ablate_out/seedS/audit_name``); trains nothing."""
+    import numpy as np
+
+    from bddoia_tools.api import load_audit
+    from pipelines.audit.reweight import confident_contradiction
+    from pipelines.audit.schema import SCOPES
+
+    clean = planted_clean_labels(synth)
+    scope = list(SCOPES["actions"])
+    lines = [f"RW's confident-contradiction flag on train action labels ({audit_name}), "
+             "against the planted truth; 'net' = wrong action labels after flipping every "
+             "flagged one, minus before"]
+    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*")
+                   if (p / audit_name).is_dir())
+    for level in levels:
+        for seed in seeds:
+            ls = load_audit(ablate_out / f"seed{seed}" / audit_name).label_scores
+            ls = ls[ls["split"] == "train"]
+            labels = list(dict.fromkeys(ls["label"]))
+            files = list(dict.fromkeys(ls["file_name"].astype(str)))
+            wide = {c: ls.pivot(index="file_name", columns="label", values=c)
+                    .loc[files, labels].to_numpy() for c in ("y", "alpha", "beta")}
+            y = wide["y"].astype(int)
+            hit = confident_contradiction(y, wide["alpha"], wide["beta"], scope, level)[:, scope]
+            truth = np.array([clean.get(f, y[i].tolist()) for i, f in enumerate(files)])[:, scope]
+            wrong = truth != y[:, scope]
+            fixed, broken = int((hit & wrong).sum()), int((hit & ~wrong).sum())
+            lines.append(f"  level {level:g} seed {seed}: {int(hit.sum())} flagged, {fixed} of "
+                         f"them wrong (precision {fixed / max(1, int(hit.sum())):.2f}; "
+                         f"{int(wrong.sum())} wrong action labels in train, recall "
+                         f"{fixed / max(1, int(wrong.sum())):.2f}); net {broken - fixed:+d}")
+    return "\n".join(lines)
+
+
 def rescore_clean_test(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> str:
     """The ablation's table and CI again, every run's best checkpoint scored on clean test
     labels (:func:`clean_test_splits`); returns the printed text."""
@@ -375,6 +418,11 @@ def main() -> None:
                     help="after a noisy ablation: phase 2 with a perfect label-error detector "
                     "(planted errors weight 0) and on clean train labels, from the same phase 1, "
                     "against the control (the benchmark's headroom)")
+    ap.add_argument("--flag-precision", action="store_true",
+                    help="after a noisy ablation: how many of the train action labels RW's "
+                    "flag reads as confidently contradicted are wrong (would relabelling help?)")
+    ap.add_argument("--audit-name", default="audit", help="--flag-precision: the audit folder "
+                    "of each seed (audit_folds3 for an --rw-only --folds 3 run)")
     ap.add_argument("--ablate-dir", type=Path, default=None,
                     help="--rescore-clean-test: the ablation folder (default WORK/noisy/ablate)")
     ap.add_argument("--data-seed", type=int, default=0, help="synth seed of the data sets (another "
@@ -392,6 +440,10 @@ def main() -> None:
         splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
         print(oracle(a.ablate_dir or a.work / "noisy" / "ablate", splits,
                      a.work / "noisy" / "synth"))
+        return
+    if a.flag_precision:
+        print(flag_precision(a.ablate_dir or a.work / "noisy" / "ablate",
+                             a.work / "noisy" / "synth", a.audit_name))
         return
     if a.rw_only:
         splits = prepare(a.work, "noisy", a.n, a.size, a.data_seed)
