@@ -43,6 +43,10 @@ from typing import Any
 import numpy as np
 
 _CHUNK_BITS = 16
+#: Version of :func:`pair_score`'s arithmetic, part of a cached score's fingerprint
+#: (``probe_cache.score_fingerprint``): bumped when a score can change in any digit, so a
+#: re-run never mixes scores of two versions. 2: OpenCV block differences and histogram LUT.
+SCORE_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -398,11 +402,6 @@ def find_candidates(hashes: np.ndarray, cfg: NearDupConfig | None = None,
 # ----------------------------------------------------------------------------- stage 2
 
 
-def _zscore(x: np.ndarray) -> np.ndarray:
-    s = float(x.std())
-    return (x - float(x.mean())) / (s if s > 1e-6 else 1.0)
-
-
 _WINDOWS: dict[tuple[int, int], np.ndarray] = {}
 
 
@@ -412,6 +411,9 @@ def _window(shape: tuple[int, int]) -> np.ndarray:
     if shape not in _WINDOWS:
         _WINDOWS[shape] = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
     return _WINDOWS[shape]
+
+
+_LEVELS = np.arange(256, dtype=np.float64)
 
 
 def match_histogram(b: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -424,24 +426,47 @@ def match_histogram(b: np.ndarray, a: np.ndarray) -> np.ndarray:
     Returns:
         float32 array of ``b``'s shape.
     """
-    levels = np.arange(256, dtype=np.float64)
+    import cv2
+
+    b8 = np.ascontiguousarray(b, np.uint8)
     ha = np.bincount(np.asarray(a, np.uint8).ravel(), minlength=256).astype(np.float64)
-    hb = np.bincount(np.asarray(b, np.uint8).ravel(), minlength=256).astype(np.float64)
+    hb = np.bincount(b8.ravel(), minlength=256).astype(np.float64)
     mid_a = (np.cumsum(ha) - ha / 2) / ha.sum()
     mid_b = (np.cumsum(hb) - hb / 2) / hb.sum()
     present = ha > 0
-    lut = np.interp(mid_b, mid_a[present], levels[present]).astype(np.float32)
-    return lut[np.asarray(b, np.uint8)]
+    lut = np.interp(mid_b, mid_a[present], _LEVELS[present]).astype(np.float32)
+    return cv2.LUT(b8, lut)  # = lut[b8], 4x faster than numpy's fancy indexing on a thumbnail
+
+
+def _mean_std(x: np.ndarray) -> tuple[float, float]:
+    """Mean and population sd of a float32 image (OpenCV, accumulated in float64); an sd
+    below 1e-6 (a flat image) counts as 1."""
+    import cv2
+
+    m, s = cv2.meanStdDev(x)
+    sd = float(s[0, 0])
+    return float(m[0, 0]), (sd if sd > 1e-6 else 1.0)
 
 
 def block_scores(a: np.ndarray, b: np.ndarray, block: int, margin: int) -> np.ndarray:
-    """Mean |z(a) - z(b)| per ``block``×``block`` tile of the interior (``margin`` cut off)."""
+    """Mean |z(a) - z(b)| per ``block``×``block`` tile of the interior (``margin`` cut off).
+
+    z(x) = (x - mean) / sd over the interior, with OpenCV's mean and sd and in-place float32
+    arithmetic: several times faster on a thumbnail than the plain numpy expression, equal to
+    it within float32 rounding, and exactly 0 for identical images.
+    """
     import cv2
 
     h, w = a.shape
-    ia = a[margin : h - margin, margin : w - margin]
-    ib = b[margin : h - margin, margin : w - margin]
-    diff = np.abs(_zscore(ia) - _zscore(ib)).astype(np.float32)
+
+    def z(x: np.ndarray) -> np.ndarray:
+        x = np.array(x[margin : h - margin, margin : w - margin], dtype=np.float32)  # a copy
+        m, sd = _mean_std(x)
+        x -= m
+        x *= 1.0 / sd
+        return x
+
+    diff = cv2.absdiff(z(a), z(b))
     bh, bw = diff.shape[0] // block, diff.shape[1] // block
     if bh == 0 or bw == 0:
         return np.array([float(diff.mean())])

@@ -14,7 +14,7 @@ computes anyway, so a changed, renamed or moved file can never be served a stale
 Entries are only valid for the settings that produced them: the file's ``meta`` holds a
 fingerprint (cache format, OpenCV version, thumbnail and hash sizes, ``--max-pixels``: made by
 :func:`bddoia_tools.imaging.probe_fingerprint`; for the scores also the near-duplicate
-settings). A cache whose fingerprint differs, that cannot be read,
+settings and ``near_dup.SCORE_FORMAT``, which drop only the scores when they differ). A cache whose fingerprint differs, that cannot be read,
 or whose arrays do not fit together is ignored as a whole (the run says so and rewrites it).
 
 The file (``OUT/.bddoia-cache/clean.npz`` unless ``--cache-dir`` says otherwise) holds the
@@ -52,8 +52,12 @@ _MAX_ENTRY_BYTES = 16 * 1024  # sha256 hex digests as fixed-width ASCII (no trai
 
 
 def score_fingerprint(near: Any) -> dict[str, Any]:
-    """What a cached pair score depends on besides the two thumbnails."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(near).items()}
+    """What a cached pair score depends on besides the two thumbnails: the near-duplicate
+    settings and the version of the scoring code (``near_dup.SCORE_FORMAT``)."""
+    from bddoia_tools.near_dup import SCORE_FORMAT
+
+    return {"score_format": SCORE_FORMAT,
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(near).items()}}
 
 
 #: What reading a damaged or foreign cache file can raise (numpy's npz reader and json).

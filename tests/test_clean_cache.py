@@ -145,6 +145,18 @@ def test_scores_of_other_near_settings_are_not_reused(dataset, tmp_path):
     _same_outputs(fresh, tmp_path)
 
 
+def test_scores_of_another_scoring_version_are_not_reused(dataset, tmp_path, monkeypatch):
+    root, _cold = dataset
+    _run(root, tmp_path)
+    assert any("pair scores from the re-run cache" in s for s in _run(root, tmp_path))
+    from bddoia_tools import near_dup
+
+    monkeypatch.setattr(near_dup, "SCORE_FORMAT", near_dup.SCORE_FORMAT + 1)  # new arithmetic
+    said = _run(root, tmp_path)
+    assert any(s.startswith("Re-run cache:") for s in said)  # the probes stay valid
+    assert not any("pair scores from the re-run cache" in s for s in said)
+
+
 def test_shared_cache_dir_and_cli_flags(dataset, tmp_path):
     root, cold = dataset
     shared = tmp_path / "shared"

@@ -116,6 +116,49 @@ def test_block_scores_shape_and_local_change():
     assert int((s > 0.1).sum()) <= 4 and s.max() > 0.5  # the z-score shifts the rest a little
 
 
+def _block_scores_reference(a, b, block, margin):
+    """The definition, in numpy: mean |z(a) - z(b)| per block of the interior."""
+    def z(x):
+        s = float(x.std())
+        return (x - float(x.mean())) / (s if s > 1e-6 else 1.0)
+
+    h, w = a.shape
+    d = np.abs(z(a[margin:h - margin, margin:w - margin].astype(np.float64))
+               - z(b[margin:h - margin, margin:w - margin].astype(np.float64)))
+    bh, bw = d.shape[0] // block, d.shape[1] // block
+    ys = np.linspace(0, d.shape[0], bh + 1).astype(int)
+    xs = np.linspace(0, d.shape[1], bw + 1).astype(int)
+    return np.array([d[ys[i]:ys[i + 1], xs[j]:xs[j + 1]].mean()
+                     for i in range(bh) for j in range(bw)])
+
+
+@pytest.mark.parametrize("shape", [(54, 96), (50, 91)])  # exact tiling, and partial last blocks
+def test_block_scores_equal_the_numpy_definition(shape):
+    rng = np.random.default_rng(3)
+    for k in range(5):
+        a = rng.integers(0, 256, shape).astype(np.float32)
+        b = (a * 0.7 + rng.normal(0, 20, shape)).astype(np.float32)
+        if k == 4:
+            b[:] = 17.0  # flat: sd 0 counts as 1
+        got = block_scores(a, b, block=6, margin=3)
+        np.testing.assert_allclose(got, _block_scores_reference(a, b, 6, 3), rtol=0, atol=1e-5)
+
+
+def test_match_histogram_is_its_lookup_table():
+    rng = np.random.default_rng(4)
+    a = rng.integers(0, 200, (54, 96)).astype(np.uint8)
+    b = rng.integers(30, 256, (54, 96)).astype(np.uint8)
+    out = match_histogram(b, a)
+    assert out.dtype == np.float32 and out.shape == b.shape
+    # one output level per input level (a lookup table), monotone (the quantile map), in a's range
+    vals = []
+    for v in np.unique(b):
+        o = out[b == v]
+        assert (o == o[0]).all()
+        vals.append(float(o[0]))
+    assert vals == sorted(vals) and vals[0] >= 0 and vals[-1] <= 199
+
+
 def test_synthetic_near_duplicates_pass_and_hard_negatives_fail():
     sr = pytest.importorskip("bddoia_tools.synth_render")
     rng = np.random.default_rng(5)
