@@ -42,6 +42,8 @@ SOFTPLUS = {"head": "edl", "evidence": "softplus", "logit_bce": 0.0}
 #: evidence + logit BCE 2, the same settings as ``edl_exp_lbce2``).
 VARIANTS: dict[str, dict] = {
     "bce": {"head": "bce"},
+    # BCE with EDL's best-epoch monitor (val AUC): both heads' epochs chosen the same way
+    "bce_auc": {"head": "bce", "early_stop": "val_auc"},
     "edl": {"head": "edl"},
     "edl_softplus": SOFTPLUS,
     "edl_exp": {**SOFTPLUS, "evidence": "exp"},
