@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bddoia_tools.atomic import sweep_stale_temps, write_bytes_atomic
+from bddoia_tools.near_dup import SCORE_FORMAT
 
 if TYPE_CHECKING:
     from bddoia_tools.imaging import ImageProbe
@@ -54,8 +55,6 @@ _MAX_ENTRY_BYTES = 16 * 1024  # sha256 hex digests as fixed-width ASCII (no trai
 def score_fingerprint(near: Any) -> dict[str, Any]:
     """What a cached pair score depends on besides the two thumbnails: the near-duplicate
     settings and the version of the scoring code (``near_dup.SCORE_FORMAT``)."""
-    from bddoia_tools.near_dup import SCORE_FORMAT
-
     return {"score_format": SCORE_FORMAT,
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(near).items()}}
 

@@ -149,9 +149,8 @@ def test_scores_of_another_scoring_version_are_not_reused(dataset, tmp_path, mon
     root, _cold = dataset
     _run(root, tmp_path)
     assert any("pair scores from the re-run cache" in s for s in _run(root, tmp_path))
-    from bddoia_tools import near_dup
-
-    monkeypatch.setattr(near_dup, "SCORE_FORMAT", near_dup.SCORE_FORMAT + 1)  # new arithmetic
+    # as if the cache had been written by a toolkit whose pair scores differ (near_dup.SCORE_FORMAT)
+    monkeypatch.setattr(probe_cache, "SCORE_FORMAT", probe_cache.SCORE_FORMAT + 1)
     said = _run(root, tmp_path)
     assert any(s.startswith("Re-run cache:") for s in said)  # the probes stay valid
     assert not any("pair scores from the re-run cache" in s for s in said)
