@@ -246,13 +246,16 @@ def flag_precision(ablate_out: Path, synth: Path, audit_name: str = "audit",
     from pipelines.audit.reweight import confident_contradiction
     from pipelines.audit.schema import SCOPES
 
+    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*")
+                   if (p / audit_name).is_dir())
+    if not seeds:
+        sys.exit(f"Error: no {ablate_out}/seed*/{audit_name}: run the noisy ablation (or "
+                 "--rw-only, with --folds K for audit_foldsK) first, or pass --ablate-dir")
     clean = planted_clean_labels(synth)
     scope = list(SCOPES["actions"])
     lines = [f"RW's confident-contradiction flag on train action labels ({audit_name}), "
              "against the planted truth; 'net' = wrong action labels after flipping every "
              "flagged one, minus before"]
-    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*")
-                   if (p / audit_name).is_dir())
     for level in levels:
         for seed in seeds:
             ls = load_audit(ablate_out / f"seed{seed}" / audit_name).label_scores
