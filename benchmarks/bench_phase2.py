@@ -118,6 +118,13 @@ def clean_test_splits(splits: Path, clean: dict[str, list[int]]) -> tuple[Path, 
     return _relabel(splits, clean, "test", splits.parent / "splits_clean_test")
 
 
+def ablation_seeds(ablate_out: Path, inside: str = ".") -> list[int]:
+    """The seeds of an ablation folder (``seedS/``) that hold ``inside`` (a run or audit
+    folder; default: any), in numeric order."""
+    return sorted(int(p.name[4:]) for p in ablate_out.glob("seed*")
+                  if p.name[4:].isdigit() and (p / inside).is_dir())
+
+
 #: The oracle runs of ``--oracle`` (what phase 2 could gain if the label errors were known).
 ORACLES = {
     "oracle_rw": "RW oracle: planted errors weight 0",
@@ -175,7 +182,7 @@ def oracle(ablate_out: Path, splits: Path, synth: Path, n_boot: int = 2000) -> s
                        "rule": np.where(is_bad, "oracle_mislabeled", "oracle_clean"),
                        "evidence": "synth truth.json"})
     scores: dict[str, dict[str, dict[int, np.ndarray]]] = {"noisy": {}, "clean": {}}
-    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*") if p.is_dir())
+    seeds = ablation_seeds(ablate_out)
     for seed in seeds:
         sd = ablate_out / f"seed{seed}"
         init = json.loads((sd / "phase1" / "summary.json").read_text())["best_checkpoint"]
@@ -243,31 +250,32 @@ def flag_precision(ablate_out: Path, synth: Path, audit_name: str = "audit",
     import numpy as np
 
     from bddoia_tools.api import load_audit
+    from bddoia_tools.labels import LABEL_CODES
     from pipelines.audit.reweight import confident_contradiction
     from pipelines.audit.schema import SCOPES
 
-    seeds = sorted(int(p.name[4:]) for p in ablate_out.glob("seed*")
-                   if (p / audit_name).is_dir())
+    seeds = ablation_seeds(ablate_out, audit_name)
     if not seeds:
         sys.exit(f"Error: no {ablate_out}/seed*/{audit_name}: run the noisy ablation (or "
                  "--rw-only, with --folds K for audit_foldsK) first, or pass --ablate-dir")
     clean = planted_clean_labels(synth)
     scope = list(SCOPES["actions"])
+    per_seed = {}  # seed -> (y, alpha, beta, wrong): each audit read once, for every level
+    for seed in seeds:
+        ls = load_audit(ablate_out / f"seed{seed}" / audit_name).label_scores
+        ls = ls[ls["split"] == "train"]
+        files = list(dict.fromkeys(ls["file_name"].astype(str)))
+        y, al, be = (ls.pivot(index="file_name", columns="label", values=c)
+                     .loc[files, list(LABEL_CODES)].to_numpy() for c in ("y", "alpha", "beta"))
+        y = y.astype(int)
+        truth = np.array([clean.get(f, y[i].tolist()) for i, f in enumerate(files)])
+        per_seed[seed] = (y, al, be, (truth != y)[:, scope])
     lines = [f"RW's confident-contradiction flag on train action labels ({audit_name}), "
              "against the planted truth; 'net' = wrong action labels after flipping every "
              "flagged one, minus before"]
     for level in levels:
-        for seed in seeds:
-            ls = load_audit(ablate_out / f"seed{seed}" / audit_name).label_scores
-            ls = ls[ls["split"] == "train"]
-            labels = list(dict.fromkeys(ls["label"]))
-            files = list(dict.fromkeys(ls["file_name"].astype(str)))
-            wide = {c: ls.pivot(index="file_name", columns="label", values=c)
-                    .loc[files, labels].to_numpy() for c in ("y", "alpha", "beta")}
-            y = wide["y"].astype(int)
-            hit = confident_contradiction(y, wide["alpha"], wide["beta"], scope, level)[:, scope]
-            truth = np.array([clean.get(f, y[i].tolist()) for i, f in enumerate(files)])[:, scope]
-            wrong = truth != y[:, scope]
+        for seed, (y, al, be, wrong) in per_seed.items():
+            hit = confident_contradiction(y, al, be, scope, level)[:, scope]
             fixed, broken = int((hit & wrong).sum()), int((hit & ~wrong).sum())
             lines.append(f"  level {level:g} seed {seed}: {int(hit.sum())} flagged, {fixed} of "
                          f"them wrong (precision {fixed / max(1, int(hit.sum())):.2f}; "

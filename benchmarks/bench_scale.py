@@ -255,18 +255,14 @@ def main() -> None:
     cpu_fits: dict[str, tuple[list[int], list[float]]] = {}
     for r in rows:
         tv, cv = r["t_verify"], r.get("cpu_verify")
-        total = r["t_candidates"] + r["t_prefilter"] + (tv or 0.0)
-        r["total"] = total if tv is not None else None
+        r["total"] = _wall(r) if tv is not None else None
         r["cpu_total"] = (r["cpu_candidates"] + r["cpu_prefilter"] + cv
                           if tv is not None and cv is not None else None)
-        if tv is not None:
-            fits.setdefault(r["variant"], ([], []))
-            fits[r["variant"]][0].append(r["images"])
-            fits[r["variant"]][1].append(total)
-        if r["cpu_total"] is not None:
-            cpu_fits.setdefault(r["variant"], ([], []))
-            cpu_fits[r["variant"]][0].append(r["images"])
-            cpu_fits[r["variant"]][1].append(r["cpu_total"])
+        for fit, key in ((fits, "total"), (cpu_fits, "cpu_total")):
+            if r[key] is not None:
+                ns, ts = fit.setdefault(r["variant"], ([], []))
+                ns.append(r["images"])
+                ts.append(r[key])
         print(f"{r['variant']:<7} {r['images']:>8,} {r['candidates']:>11,} {r['to_verify']:>10,} "
               f"{'-' if r['verified'] is None else format(r['verified'], ','):>9} "
               f"{'-' if 'recall' not in r else format(r['recall'], '.3f'):>7} "

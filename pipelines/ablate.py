@@ -133,22 +133,24 @@ class AblateConfig:
         """The config of a saved ``config.json`` (:meth:`to_dict`'s inverse; keys that are not
         fields, such as ``lr_phase2_used``, are ignored)."""
         kw = {f.name: d[f.name] for f in fields(cls) if f.name in d}
-        for k in ("splits_dir", "out", "boxes", "cache_dir"):
-            if k in kw:
-                kw[k] = None if kw[k] is None else Path(kw[k])
-        for k in ("image_size", "variants", "lr_phase2"):
-            if k in kw:
-                kw[k] = tuple(kw[k])
+        for k in _PATH_FIELDS & kw.keys():
+            kw[k] = None if kw[k] is None else Path(kw[k])
+        for k in _TUPLE_FIELDS & kw.keys():
+            kw[k] = tuple(kw[k])
         return cls(**kw)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("splits_dir", "out", "boxes", "cache_dir"):
+        for k in _PATH_FIELDS:
             d[k] = None if d[k] is None else str(d[k])
-        d["image_size"] = list(self.image_size)
-        d["variants"] = list(self.variants)
-        d["lr_phase2"] = list(self.lr_phase2)
+        for k in _TUPLE_FIELDS:
+            d[k] = list(d[k])
         return d
+
+
+#: AblateConfig fields that JSON holds as strings / lists (to_dict and from_dict convert them).
+_PATH_FIELDS = frozenset({"splits_dir", "out", "boxes", "cache_dir"})
+_TUPLE_FIELDS = frozenset({"image_size", "variants", "lr_phase2"})
 
 
 @dataclass
