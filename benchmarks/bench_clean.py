@@ -40,6 +40,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from checkout import HERE, check_imports_from, checkout_env
+
 TOOLS = ("bddoia", "imagededup", "cleanvision")
 TRUTH = "bench_truth.json"
 
@@ -254,23 +256,38 @@ def command_root(folder: Path, work: Path, seed: int = 0) -> Path:
     return root
 
 
+_FLAGS: dict[str, str] = {}
+
+
+def _clean_has_flag(src: Path | None, env: dict, flag: str) -> bool:
+    """Whether ``bddoia clean`` of checkout ``src`` (None: this one) has ``flag``."""
+    key = str(src or HERE)
+    if key not in _FLAGS:
+        _FLAGS[key] = subprocess.run([sys.executable, "-m", "bddoia_tools", "clean", "--help"],
+                                     capture_output=True, text=True, env=env,
+                                     cwd=src or HERE).stdout
+    return flag in _FLAGS[key]
+
+
 def measure_command(root: Path, out: Path, workers: int, src: Path | None,
                     cache: bool = False) -> dict:
     """``bddoia clean ROOT --out OUT --timings`` as a user runs it (a fresh interpreter), from
     this checkout or from ``src``; wall seconds of the whole process and its --timings lines.
 
-    ``cache``: let the run use (and write) its re-run cache in ``OUT``; off (``--no-cache``)
-    for this checkout otherwise, so every timed run decodes every image."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(src) if src else str(Path(__file__).resolve().parents[1])
-    args = [sys.executable, "-m", "bddoia_tools", "clean", str(root), "--out", str(out),
+    ``cache``: let the run use (and write) its re-run cache in ``OUT``; off (``--no-cache``,
+    where the checkout has it) otherwise, so every timed run decodes every image. The child runs
+    in the checkout it imports (``benchmarks/checkout.py``)."""
+    env = checkout_env(src)  # and cwd=src: ``-m`` puts the working directory first
+    check_imports_from(src, env)
+    args = [sys.executable, "-m", "bddoia_tools", "clean", str(Path(root).resolve()), "--out",
+            str(Path(out).resolve()),
             "--workers", str(workers), "--force", "--expected-size", "any"]
     if src is None:
         args.append("--timings")
-        if not cache:
-            args.append("--no-cache")
+    if not cache and _clean_has_flag(src, env, "--no-cache"):  # an older checkout may lack it
+        args.append("--no-cache")
     t0 = time.perf_counter()
-    res = subprocess.run(args, capture_output=True, text=True, env=env)
+    res = subprocess.run(args, capture_output=True, text=True, env=env, cwd=src or HERE)
     dt = time.perf_counter() - t0
     if res.returncode != 0:
         return {"error": res.stderr.strip().splitlines()[-1:]}

@@ -12,7 +12,9 @@ before; ``--pin`` pins them and the run to the same CPUs). Fair share beside two
 processes on 2 CPUs is 2x the quiet wall time, with the same CPU time; CPU time that grows
 under load is threads spinning, not working. ``--baseline-src`` runs the same with another
 checkout (``git archive <commit> | tar -x -C DIR``) in the same invocation, so the two compare
-on the same machine state.
+on the same machine state; each child runs with its working directory in the checkout it is
+meant to import, and the script checks that it does (``benchmarks/checkout.py``: before that,
+a run started from the repository root measured this checkout twice).
 
 The machine's load average is printed before every measurement: on a machine shared with other
 work, "quiet" means "without our two busy processes", and the numbers mean only that.
@@ -28,13 +30,13 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parents[1]
+from checkout import HERE, check_imports_from, checkout_env
+
 SPIN = "while True: pass"
 
 
 def _env(src: Path) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(src)
+    env = checkout_env(src)  # run with cwd=src as well (benchmarks/checkout.py)
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # measure what a user gets
         env.pop(k, None)
     return env
@@ -44,12 +46,14 @@ def _pin(cpus):
     return (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
 
 
-def timed(cmd: list[str], env: dict, log: Path, cpus=None) -> tuple[float, float]:
-    """Run ``cmd``; (wall s, CPU s of that process and its children)."""
+def timed(cmd: list[str], env: dict, log: Path, cpus=None,
+          cwd: Path = HERE) -> tuple[float, float]:
+    """Run ``cmd`` in ``cwd`` (the checkout it imports); (wall s, CPU s of that process and its
+    children)."""
     t0 = time.perf_counter()
     with log.open("w") as fh:
         p = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                             preexec_fn=_pin(cpus))
+                             preexec_fn=_pin(cpus), cwd=cwd)
         _, status, ru = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
@@ -69,7 +73,7 @@ def prepare_train_data(work: Path, n: int, src: Path) -> Path:
                  ["clean", str(d / "synth"), "--out", str(d / "clean"), "--expected-size",
                   "320x180", "--force"],
                  ["splits", str(d / "clean")]):
-        subprocess.run(py + args, env=env, check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(py + args, env=env, check=True, stdout=subprocess.DEVNULL, cwd=src)
     return splits
 
 
@@ -90,6 +94,7 @@ def command(a, work: Path, src: Path, tag: str) -> list[str]:
 
 def measure(a, work: Path, name: str, src: Path) -> dict:
     env = _env(src)
+    check_imports_from(src, env)
     cpus = set(sorted(os.sched_getaffinity(0))[:2]) if a.pin else None
     row = {"checkout": name}
     for mode in ("quiet", "busy"):
@@ -101,7 +106,7 @@ def measure(a, work: Path, name: str, src: Path) -> dict:
             time.sleep(1.0)
         try:
             wall, cpu = timed(command(a, work, src, f"{name}-{mode}"), env,
-                              work / f"{name}-{mode}.log", cpus)
+                              work / f"{name}-{mode}.log", cpus, cwd=src)
         finally:
             for s in spinners:
                 s.kill()
@@ -126,6 +131,7 @@ def main() -> None:
     ap.add_argument("--pin", action="store_true",
                     help="pin the run and the busy processes to the same 2 CPUs")
     a = ap.parse_args()
+    a.work = a.work.resolve()  # the children run in the checkout they import
     sys.path.insert(0, str(HERE))
     from bddoia_tools.demo import DemoConfig
 

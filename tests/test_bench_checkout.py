@@ -1,0 +1,44 @@
+"""benchmarks/checkout.py: a baseline run imports the baseline checkout, not this one."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _helper():
+    spec = importlib.util.spec_from_file_location("bench_checkout", ROOT / "benchmarks" /
+                                                  "checkout.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_child_in_the_baseline_checkout_imports_the_baseline(tmp_path, monkeypatch):
+    ck = _helper()
+    old = tmp_path / "old"
+    (old / "bddoia_tools").mkdir(parents=True)
+    (old / "bddoia_tools" / "__init__.py").write_text("MARK = 'old'\n")
+    (old / "bddoia_tools" / "__main__.py").write_text("print('old checkout')\n")
+    monkeypatch.chdir(ROOT)  # where a user starts the benchmark, with this checkout installed
+    assert ck.check_imports_from(old) == (old / "bddoia_tools").resolve()
+    env = ck.checkout_env(old)
+    # PYTHONPATH alone loses to the working directory: the bug the helper exists for
+    here = subprocess.run([sys.executable, "-m", "bddoia_tools"], env=env, cwd=ROOT,
+                          capture_output=True, text=True)
+    assert "old checkout" not in here.stdout
+    there = subprocess.run([sys.executable, "-m", "bddoia_tools"], env=env, cwd=old,
+                           capture_output=True, text=True)
+    assert there.stdout.strip() == "old checkout"
+
+
+def test_a_folder_without_the_package_is_refused(tmp_path):
+    ck = _helper()
+    with pytest.raises(SystemExit, match="not from that checkout"):
+        ck.check_imports_from(tmp_path)
