@@ -18,11 +18,76 @@ _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+#: Feature maps of at most this many cells are pooled by :func:`_roi_align_small`; larger ones
+#: by torchvision's ``roi_align`` (whose cost does not grow with the map).
+SMALL_MAP_CELLS = 512
+
+
 def _rois(boxes: torch.Tensor) -> torch.Tensor:
     """``(B, P, 4)`` padded boxes -> ``(B*P, 5)`` rois with the batch index in column 0."""
     b, p, _ = boxes.shape
     idx = torch.arange(b, device=boxes.device, dtype=boxes.dtype).repeat_interleave(p)
     return torch.cat([idx[:, None], boxes.reshape(b * p, 4)], dim=1)
+
+
+def _axis_weights(start: torch.Tensor, end: torch.Tensor, size: int, out: int,
+                  sampling: int) -> torch.Tensor:
+    """``(B, P, out, size)``: for each output bin along one axis, the weight of each map cell.
+
+    torchvision's ``roi_align(aligned=True)`` along one axis: ``out * sampling`` sample points
+    evenly inside ``[start, end)`` (map coordinates, half-pixel shifted); a point beyond one cell
+    outside the map counts 0; otherwise it is clamped into ``[0, size − 1]`` and split linearly
+    between its two neighbouring cells; a bin is the mean of its ``sampling`` points.
+    """
+    n = out * sampling
+    t = (torch.arange(n, device=start.device, dtype=start.dtype) + 0.5) / n
+    v = start[..., None] + (end - start)[..., None] * t  # (B, P, n)
+    inside = ((v >= -1) & (v <= size)).to(v.dtype)
+    v = v.clamp(0, size - 1)
+    lo = v.floor()
+    frac = (v - lo) * inside
+    lo = lo.long()
+    hi = (lo + 1).clamp(max=size - 1)
+    w = torch.zeros(*v.shape, size, device=v.device, dtype=v.dtype)
+    w.scatter_add_(-1, lo[..., None], (inside - frac)[..., None])
+    w.scatter_add_(-1, hi[..., None], frac[..., None])
+    return w.reshape(*v.shape[:-1], out, sampling, size).mean(-2)
+
+
+def _roi_align_small(fmap: torch.Tensor, boxes: torch.Tensor, out: int, scale: float,
+                     sampling: int) -> torch.Tensor:
+    """``roi_align(fmap, _rois(boxes), out, scale, sampling, aligned=True)`` as ``(B, P, C·out²)``,
+    computed as one batched matrix product.
+
+    Bilinear sampling is separable, so each box's ``out × out`` bins are a fixed ``(out², H·W)``
+    weight matrix (the outer product of the two axes' :func:`_axis_weights`) applied to the
+    flattened map; its gradient is the transposed product. On the tiny model's 6×10 maps this is
+    ~6× faster forward + backward than torchvision's CPU kernel, whose backward scatters one
+    sample at a time (``tests/test_backbones.py`` checks both against each other).
+    """
+    b, c, h, w = fmap.shape
+    p = boxes.shape[1]
+    with torch.no_grad():  # the weights depend on the boxes only, which get no gradient
+        x1, y1, x2, y2 = (boxes.to(fmap.dtype) * scale - 0.5).unbind(-1)
+        wy = _axis_weights(y1, y2, h, out, sampling)
+        wx = _axis_weights(x1, x2, w, out, sampling)
+        m = (wy[:, :, :, None, :, None] * wx[:, :, None, :, None, :]).reshape(
+            b, p * out * out, h * w)
+    pooled = torch.bmm(m, fmap.reshape(b, c, h * w).transpose(1, 2))  # (B, P·out², C)
+    return pooled.reshape(b, p, out * out, c).transpose(2, 3).reshape(b, p, c * out * out)
+
+
+def box_features(fmap: torch.Tensor, boxes: torch.Tensor, out: int, scale: float,
+                 sampling: int = 2) -> torch.Tensor:
+    """``(B, P, C·out²)`` RoIAlign (``aligned=True``) of padded ``boxes`` (input pixels) on
+    ``fmap``: :func:`_roi_align_small` for maps of at most :data:`SMALL_MAP_CELLS` cells,
+    torchvision's ``roi_align`` for larger ones (same values up to float rounding)."""
+    b, p, _ = boxes.shape
+    if fmap.shape[-2] * fmap.shape[-1] <= SMALL_MAP_CELLS:
+        return _roi_align_small(fmap, boxes, out, scale, sampling)
+    loc = roi_align(fmap, _rois(boxes), output_size=out, spatial_scale=scale,
+                    sampling_ratio=sampling, aligned=True)
+    return loc.reshape(b, p, -1)
 
 
 class Extractor(nn.Module):
@@ -70,12 +135,11 @@ class TinyExtractor(Extractor):
             self.freeze()
 
     def forward(self, images: torch.Tensor, boxes: torch.Tensor):
-        fmap = self.body(images - 0.5)  # (B, C, H/16, W/16)
+        # channels-last: oneDNN's CPU convolutions of this size run ~1.3x faster forward + backward
+        x = (images - 0.5).contiguous(memory_format=torch.channels_last)
+        fmap = self.body(x)  # (B, C, H/16, W/16)
         glob = F.adaptive_avg_pool2d(fmap, self.grid)  # (B, C, gh, gw)
-        b, p, _ = boxes.shape
-        loc = roi_align(fmap, _rois(boxes), output_size=self.box_pool,
-                        spatial_scale=1.0 / self.stride, sampling_ratio=2, aligned=True)
-        return glob, loc.reshape(b, p, self.box_dim)
+        return glob, box_features(fmap, boxes, self.box_pool, 1.0 / self.stride)
 
 
 class R50FPNExtractor(Extractor):

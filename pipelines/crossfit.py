@@ -230,7 +230,7 @@ def fit_on_features(model, source, rows: np.ndarray, cfg: FitConfig, *,
     rows = np.asarray(rows, dtype=np.int64)
     model.to(cfg.device)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     seen = np.zeros(0, np.int64)
     rec_a: list[np.ndarray] = []

@@ -577,7 +577,8 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
     pos_weight = (positive_weight(action_pos_weight=tuple(cfg.action_pos_weight))
                   if cfg.pos_weight else torch.ones(N_LABELS, dtype=torch.float64))
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # fused: one kernel per step for all parameters (the update is the same Adam)
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     net = model
     if dist.world > 1:

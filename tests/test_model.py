@@ -244,3 +244,39 @@ def test_oia_r50_from_a_local_weights_file(tmp_path):
     m2, _ = restore_model(ck)
     torch.testing.assert_close(m2(boxes, mask, images=images)["raw"], out["raw"])
     np.testing.assert_array_equal(mask.numpy(), mask.numpy())
+
+
+# ----------------------------------------------------------------------------- RoI pooling
+@pytest.mark.parametrize("hw", [(6, 10), (1, 1), (3, 17), (23, 40)])
+@pytest.mark.parametrize("out,sampling", [(2, 2), (3, 1), (1, 4)])
+def test_box_features_equal_torchvision_roi_align(hw, out, sampling):
+    """The matrix-product RoIAlign of small maps equals torchvision's ``roi_align(aligned=True)``
+    in value and gradient: boxes inside, across the edges, wholly outside, degenerate and padded."""
+    from torchvision.ops import roi_align
+
+    from model.backbones import SMALL_MAP_CELLS, _roi_align_small, _rois, box_features
+
+    h, w = hw
+    stride = 16.0
+    g = torch.Generator().manual_seed(h * 100 + w)
+    fmap = torch.randn(3, 5, h, w, generator=g, dtype=torch.float64, requires_grad=True)
+    size = torch.tensor([w * stride, h * stride], dtype=torch.float64)
+    xy = (torch.rand(3, 9, 2, generator=g, dtype=torch.float64) * 1.4 - 0.2) * size
+    wh = torch.rand(3, 9, 2, generator=g, dtype=torch.float64) * size
+    boxes = torch.cat([xy, xy + wh], -1)
+    boxes[:, 0] = torch.tensor([-3 * w * stride, -3 * h * stride, -w * stride, -h * stride])
+    boxes[:, 1] = torch.tensor([0.0, 0.0, w * stride, h * stride])  # the whole map
+    boxes[:, 2] = torch.tensor([5.0, 5.0, 5.0, 5.0])  # a point
+    boxes[:, -2:] = 0.0  # padding rows
+    want = roi_align(fmap, _rois(boxes), output_size=out, spatial_scale=1 / stride,
+                     sampling_ratio=sampling, aligned=True).reshape(3, 9, -1)
+    got = _roi_align_small(fmap, boxes, out, 1 / stride, sampling)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    grad = torch.randn(want.shape, generator=g, dtype=torch.float64)
+    (g_want,) = torch.autograd.grad(want, fmap, grad)
+    (g_got,) = torch.autograd.grad(got, fmap, grad)
+    torch.testing.assert_close(g_got, g_want, rtol=0, atol=1e-12)
+    # the dispatcher: small maps by the matrix product, large ones by torchvision
+    via = box_features(fmap, boxes, out, 1 / stride, sampling)
+    torch.testing.assert_close(via, want, rtol=0, atol=1e-12)
+    assert (h * w <= SMALL_MAP_CELLS) == (hw != (23, 40))
