@@ -114,6 +114,22 @@ def scores(y: np.ndarray, p: np.ndarray, thr: np.ndarray) -> dict[str, float]:
     return out
 
 
+def best_f1(y: np.ndarray, p: np.ndarray) -> float:
+    """The F1 of one label at its best threshold on these very labels (every distinct ``p``):
+    an upper bound, not a result. Beside the val-threshold F1 it tells a gap in ranking from a
+    gap in how well a val threshold transfers."""
+    y = y.astype(bool)
+    if not y.any():
+        return float("nan")
+    order = np.argsort(-p, kind="stable")
+    ys, ps = y[order], p[order]
+    tp = np.cumsum(ys)
+    k = np.arange(1, len(ys) + 1)
+    last = np.r_[ps[1:] != ps[:-1], True]  # cut only between distinct scores
+    f1 = 2.0 * tp / (k + y.sum())
+    return float(f1[last].max())
+
+
 def ranking(y: np.ndarray, p: np.ndarray, u: np.ndarray | None) -> dict[str, float]:
     """:data:`RANKING` of one split (``u`` None: a head without evidence)."""
     from pipelines.metrics import auroc
@@ -157,6 +173,7 @@ def run_one(name: str, kw: dict, seed: int, splits: Path, work: Path, a) -> dict
     return {"variant": name, "seed": seed, "best_epoch": best_epoch, "seconds": secs,
             **scores(pt.y, pt.p, thr),
             **{f"thr_{c}": float(thr[i]) for i, c in enumerate(ACTIONS)},
+            **{f"opt_F1_{c}": best_f1(pt.y[:, i], pt.p[:, i]) for i, c in enumerate(ACTIONS)},
             **{f"p05_{k}": v for k, v in scores(pt.y, pt.p, half).items()},
             # val at p > 0.5 (what a variant is chosen by; the val-threshold F1 is optimistic)
             **{f"val_p05_{k}": v for k, v in scores(pv.y, pv.p, half).items()},
@@ -218,6 +235,9 @@ def main() -> None:
     text = "\n\n".join(f"{title}\n{summary_text(df, names[0], pre)}" for title, pre in (
         ("test, per-label thresholds chosen on val:", ""), ("test, p > 0.5:", "p05_"),
         ("val, p > 0.5 (what settings are chosen by):", "val_p05_")))
+    text += ("\n\ntest, each label's F1 at its best threshold *on test* (an upper bound, not a "
+             "result: ranking without threshold transfer):\n"
+             + summary_text(df, names[0], "opt_", tuple(f"F1_{c}" for c in ACTIONS)))
     text += "\n\n" + "\n\n".join(
         f"{title}\n{summary_text(df, names[0], pre, RANKING)}" for title, pre in (
             ("val, ranking (AUROC of p) and AUROC(u, errors):", "val_"),
