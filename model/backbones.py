@@ -20,7 +20,7 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 #: Feature maps of at most this many cells are pooled by :func:`_roi_align_small`; larger ones
 #: by torchvision's ``roi_align`` (whose cost does not grow with the map).
-SMALL_MAP_CELLS = 512
+SMALL_MAP_CELLS = 1024
 
 
 def _rois(boxes: torch.Tensor) -> torch.Tensor:

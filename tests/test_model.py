@@ -247,7 +247,7 @@ def test_oia_r50_from_a_local_weights_file(tmp_path):
 
 
 # ----------------------------------------------------------------------------- RoI pooling
-@pytest.mark.parametrize("hw", [(6, 10), (1, 1), (3, 17), (23, 40)])
+@pytest.mark.parametrize("hw", [(6, 10), (1, 1), (3, 17), (23, 40), (30, 40)])
 @pytest.mark.parametrize("out,sampling", [(2, 2), (3, 1), (1, 4)])
 def test_box_features_equal_torchvision_roi_align(hw, out, sampling):
     """The matrix-product RoIAlign of small maps equals torchvision's ``roi_align(aligned=True)``
@@ -279,4 +279,4 @@ def test_box_features_equal_torchvision_roi_align(hw, out, sampling):
     # the dispatcher: small maps by the matrix product, large ones by torchvision
     via = box_features(fmap, boxes, out, 1 / stride, sampling)
     torch.testing.assert_close(via, want, rtol=0, atol=1e-12)
-    assert (h * w <= SMALL_MAP_CELLS) == (hw != (23, 40))
+    assert (h * w <= SMALL_MAP_CELLS) == (hw != (30, 40))
