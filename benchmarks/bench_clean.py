@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib.util
 import json
 import os
@@ -172,8 +173,9 @@ def measure(tool: str, folder: Path, workers: int, baseline_src: Path | None = N
 
     env = dict(os.environ)
     child_tool = tool
-    if tool == "bddoia@base":
-        env["PYTHONPATH"] = str(baseline_src)
+    if tool == "bddoia@base":  # a script child: its own folder, not the cwd, comes first
+        check_imports_from(baseline_src)
+        env = checkout_env(baseline_src)
         child_tool = "bddoia"
     with tempfile.TemporaryDirectory() as td:
         res_path = Path(td) / "res.json"
@@ -256,17 +258,12 @@ def command_root(folder: Path, work: Path, seed: int = 0) -> Path:
     return root
 
 
-_FLAGS: dict[str, str] = {}
-
-
-def _clean_has_flag(src: Path | None, env: dict, flag: str) -> bool:
-    """Whether ``bddoia clean`` of checkout ``src`` (None: this one) has ``flag``."""
-    key = str(src or HERE)
-    if key not in _FLAGS:
-        _FLAGS[key] = subprocess.run([sys.executable, "-m", "bddoia_tools", "clean", "--help"],
-                                     capture_output=True, text=True, env=env,
-                                     cwd=src or HERE).stdout
-    return flag in _FLAGS[key]
+@functools.cache
+def _clean_help(src: Path | None) -> str:
+    """``bddoia clean --help`` of checkout ``src`` (None: this one), asked once."""
+    return subprocess.run([sys.executable, "-m", "bddoia_tools", "clean", "--help"],
+                          capture_output=True, text=True, env=checkout_env(src),
+                          cwd=src or HERE).stdout
 
 
 def measure_command(root: Path, out: Path, workers: int, src: Path | None,
@@ -278,13 +275,13 @@ def measure_command(root: Path, out: Path, workers: int, src: Path | None,
     where the checkout has it) otherwise, so every timed run decodes every image. The child runs
     in the checkout it imports (``benchmarks/checkout.py``)."""
     env = checkout_env(src)  # and cwd=src: ``-m`` puts the working directory first
-    check_imports_from(src, env)
+    check_imports_from(src)
     args = [sys.executable, "-m", "bddoia_tools", "clean", str(Path(root).resolve()), "--out",
             str(Path(out).resolve()),
             "--workers", str(workers), "--force", "--expected-size", "any"]
     if src is None:
         args.append("--timings")
-    if not cache and _clean_has_flag(src, env, "--no-cache"):  # an older checkout may lack it
+    if not cache and "--no-cache" in _clean_help(src):  # an older checkout may lack it
         args.append("--no-cache")
     t0 = time.perf_counter()
     res = subprocess.run(args, capture_output=True, text=True, env=env, cwd=src or HERE)

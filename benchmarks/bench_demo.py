@@ -94,7 +94,7 @@ def command(a, work: Path, src: Path, tag: str) -> list[str]:
 
 def measure(a, work: Path, name: str, src: Path) -> dict:
     env = _env(src)
-    check_imports_from(src, env)
+    check_imports_from(src)
     cpus = set(sorted(os.sched_getaffinity(0))[:2]) if a.pin else None
     row = {"checkout": name}
     for mode in ("quiet", "busy"):

@@ -53,6 +53,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from checkout import check_imports_from, checkout_env
 
 
 def _render_one(args: tuple[int, int, int, float, int]) -> list[tuple]:
@@ -231,7 +232,8 @@ def main() -> None:
                     if a.baseline_src is None:
                         sys.exit("variant 'base' needs --baseline-src DIR")
                     script = str(a.baseline_src / "benchmarks" / "bench_scale.py")
-                    env = {**os.environ, "PYTHONPATH": str(a.baseline_src)}
+                    check_imports_from(a.baseline_src)
+                    env = checkout_env(a.baseline_src)
                 res = subprocess.run([sys.executable, script, "--child", str(path),
                                       "new" if v == "base" else v, "--workers", str(a.workers),
                                       "--old-max-verify", str(a.old_max_verify)],

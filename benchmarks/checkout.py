@@ -10,6 +10,7 @@ anywhere else.
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -26,15 +27,18 @@ def checkout_env(src: Path | None) -> dict:
     return env
 
 
-def check_imports_from(src: Path | None, env: dict | None = None) -> Path:
-    """The ``bddoia_tools`` folder a child started with ``cwd=src`` and ``env`` imports; exits
-    with a message when it is not ``src``'s own."""
-    src = Path(src or HERE).resolve()
+def check_imports_from(src: Path | None) -> Path:
+    """The ``bddoia_tools`` folder a child started with ``cwd=src`` and :func:`checkout_env`
+    imports; exits with a message when it is not ``src``'s own. Asked once per checkout."""
+    return _imports_from(Path(src or HERE).resolve())
+
+
+@functools.cache
+def _imports_from(src: Path) -> Path:
     res = subprocess.run(
         [sys.executable, "-c", "import bddoia_tools, pathlib; "
          "print(pathlib.Path(bddoia_tools.__file__).resolve().parent)"],
-        cwd=src, env=env if env is not None else checkout_env(src), capture_output=True,
-        text=True)
+        cwd=src, env=checkout_env(src), capture_output=True, text=True)
     got = Path(res.stdout.strip()) if res.returncode == 0 else None
     if got is None or got.parent != src:
         sys.exit(f"Error: a child run from {src} imports bddoia_tools from "

@@ -63,7 +63,8 @@ def _roi_align_small(fmap: torch.Tensor, boxes: torch.Tensor, out: int, scale: f
     weight matrix (the outer product of the two axes' :func:`_axis_weights`) applied to the
     flattened map; its gradient is the transposed product. On the tiny model's 6×10 maps this is
     ~6× faster forward + backward than torchvision's CPU kernel, whose backward scatters one
-    sample at a time (``tests/test_backbones.py`` checks both against each other).
+    sample at a time (``tests/test_model.py::test_box_features_equal_torchvision_roi_align`` checks
+    both against each other).
     """
     b, c, h, w = fmap.shape
     p = boxes.shape[1]
