@@ -12,7 +12,6 @@ import itertools
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.ops import roi_align
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -86,6 +85,8 @@ def box_features(fmap: torch.Tensor, boxes: torch.Tensor, out: int, scale: float
     b, p, _ = boxes.shape
     if fmap.shape[-2] * fmap.shape[-1] <= SMALL_MAP_CELLS:
         return _roi_align_small(fmap, boxes, out, scale, sampling)
+    from torchvision.ops import roi_align  # imported here: torchvision.ops takes seconds to load
+
     loc = roi_align(fmap, _rois(boxes), output_size=out, spatial_scale=scale,
                     sampling_ratio=sampling, aligned=True)
     return loc.reshape(b, p, -1)

@@ -33,6 +33,7 @@ import pandas as pd
 from bddoia_tools.errors import ConfigError
 from bddoia_tools.labels import N_ACTIONS
 from bddoia_tools.outputs import check_out, claim_files, write_marker
+from pipelines.metrics import PAPER_COLUMNS
 
 COMMAND = "ablate"
 
@@ -361,8 +362,6 @@ def _evaluate(cfg: AblateConfig, checkpoint: str) -> tuple[dict, pd.DataFrame]:
 
 def _row(variant: str, seed: int, metrics: dict, summary, extra: dict) -> dict:
     r = {"variant": variant, "seed": seed}
-    from pipelines.metrics import PAPER_COLUMNS
-
     r.update({c: float(metrics.get(c, float("nan"))) for c in PAPER_COLUMNS})
     r.update(best_epoch=int(summary.best_epoch), epochs=int(summary.epochs_completed),
              train_seconds=float(summary.seconds),

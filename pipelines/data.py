@@ -121,8 +121,11 @@ def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def to_tensor_array(img_bgr: np.ndarray) -> np.ndarray:
-    """BGR uint8 (H, W, 3) -> RGB float32 (3, H, W) in [0, 1]."""
-    return np.ascontiguousarray(img_bgr[:, :, ::-1].transpose(2, 0, 1), dtype=np.float32) / 255.0
+    """BGR uint8 (H, W, 3) -> RGB float32 (3, H, W) in [0, 1]; ``(B, H, W, 3)`` ->
+    ``(B, 3, H, W)`` likewise, in one pass (the same float32 values image by image)."""
+    out = np.ascontiguousarray(np.moveaxis(img_bgr[..., ::-1], -1, -3), dtype=np.float32)
+    out /= 255.0
+    return out
 
 
 # ----------------------------------------------------------------------------- transforms
@@ -219,27 +222,46 @@ def read_boxes_table(path: str | Path) -> pd.DataFrame:
 def proposals_from_table(data: SplitData, boxes: pd.DataFrame, image_size: tuple[int, int],
                          max_proposals: int, source: str) -> Proposals:
     """Take each image's boxes (by ``split, file_name``), best score first, scaled to
-    ``image_size`` from the image's own ``width``/``height`` (or its decoded size)."""
+    ``image_size`` from the image's own ``width``/``height`` (decoded when they are missing).
+
+    Vectorised over the boxes table (one stable sort, no per-image pandas work). Ties in
+    ``score`` keep the table's order; a missing score sorts last.
+    """
     w_in, h_in = image_size
     n = len(data)
     out = np.zeros((n, max_proposals, 4), np.float32)
     mask = np.zeros((n, max_proposals), bool)
-    sub = boxes[boxes["split"].astype(str) == data.split]
-    groups = {str(k): g for k, g in sub.groupby(sub["file_name"].astype(str), sort=False)}
-    has_size = {"width", "height"} <= set(data.table.columns)
-    for i, fn in enumerate(data.file_names):
-        g = groups.get(fn)
-        if g is None or not len(g):
-            continue
-        g = g.sort_values("score", ascending=False, kind="stable").head(max_proposals)
-        if has_size and pd.notna(data.table["width"].iloc[i]):
-            w0, h0 = float(data.table["width"].iloc[i]), float(data.table["height"].iloc[i])
-        else:
-            h0, w0 = read_image(data.image_file(i)).shape[:2]
-        xy = np.array(g[["x1", "y1", "x2", "y2"]].to_numpy(np.float32))
-        xy *= np.array([w_in / w0, h_in / h0, w_in / w0, h_in / h0], np.float32)
-        out[i, : len(xy)] = xy
-        mask[i, : len(xy)] = True
+    sub = boxes[boxes["split"].astype(str).to_numpy() == data.split]
+    if not n or not len(sub) or max_proposals < 1:
+        return Proposals(out, mask, source)
+    codes, names = pd.factorize(sub["file_name"].astype(str).to_numpy())
+    # by image, then score descending (NaN last), then table order; the first max_proposals
+    order = np.lexsort((np.arange(len(sub)), -sub["score"].to_numpy(np.float64), codes))
+    code_s = codes[order]
+    rank = np.arange(len(order)) - np.searchsorted(code_s, np.arange(len(names)))[code_s]
+    keep = rank < max_proposals
+    box_code, box_rank = code_s[keep], rank[keep]
+    xy = sub[["x1", "y1", "x2", "y2"]].to_numpy(np.float32)[order[keep]]
+    # each kept box goes to every data row of its image (a name may occur more than once)
+    row_code = pd.Index(names).get_indexer(data.file_names)  # -1: the image has no boxes
+    rows = np.flatnonzero(row_code >= 0)
+    rows = rows[np.argsort(row_code[rows], kind="stable")]
+    first = np.searchsorted(row_code[rows], np.arange(len(names)))
+    per = np.bincount(row_code[rows], minlength=len(names))[box_code]
+    box = np.repeat(np.arange(len(box_code)), per)
+    within = np.arange(len(box)) - np.repeat(np.cumsum(per) - per, per)
+    target = rows[first[box_code[box]] + within]
+    w0 = np.full(n, np.nan)
+    h0 = np.full(n, np.nan)
+    if {"width", "height"} <= set(data.table.columns):
+        w0 = np.array(pd.to_numeric(data.table["width"], errors="coerce"), np.float64)
+        h0 = np.array(pd.to_numeric(data.table["height"], errors="coerce"), np.float64)
+    for i in rows[~((w0[rows] > 0) & (h0[rows] > 0))]:  # size unknown: decode the image
+        h0[i], w0[i] = read_image(data.image_file(int(i))).shape[:2]
+    sx, sy = (w_in / w0).astype(np.float32), (h_in / h0).astype(np.float32)
+    scale = np.stack([sx, sy, sx, sy], axis=1)
+    out[target, box_rank[box]] = xy[box] * scale[target]
+    mask[target, box_rank[box]] = True
     return Proposals(out, mask, source)
 
 
@@ -330,6 +352,10 @@ class ImageStore:
         self._attached = images
         self._cache.clear()
 
+    def decoded(self, row: int) -> bool:
+        """Whether ``get(row)`` is a look-up (attached cache or kept in memory), not a decode."""
+        return (self._attached is not None and row in self._attached) or row in self._cache
+
     def get(self, row: int) -> np.ndarray:
         if self._attached is not None and row in self._attached:
             return self._attached[row]
@@ -398,19 +424,32 @@ class ImageItems:
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
-    def item(self, i: int):
+    def _item_bgr(self, i: int):
         entry = self.entries[i]
         extra = random_ag(np.random.default_rng([self.seed, self.epoch, i])) if self.augment else ()
         img, boxes, y = materialise(self.store, self.props, entry, self.label_map, extra)
-        return to_tensor_array(img), boxes, self.props.mask[entry.row], y, entry.weight
+        return img, boxes, self.props.mask[entry.row], y, entry.weight
+
+    def item(self, i: int):
+        img, *rest = self._item_bgr(i)
+        return (to_tensor_array(img), *rest)
+
+    def _needs_work(self, indices: Sequence[int]) -> bool:
+        """Whether some item of the batch is decoded or transformed (work that releases the
+        GIL, worth threads), rather than read from memory as it is."""
+        return self.augment or any(
+            self.entries[i].transform or not self.store.decoded(self.entries[i].row)
+            for i in indices)
 
     def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
-        if self.threads > 1 and len(indices) > 1:
+        if self.threads > 1 and len(indices) > 1 and self._needs_work(indices):
             with ThreadPoolExecutor(self.threads) as ex:
-                items = list(ex.map(self.item, indices))
+                items = list(ex.map(self._item_bgr, indices))
         else:
-            items = [self.item(i) for i in indices]
+            items = [self._item_bgr(i) for i in indices]
         img, boxes, mask, y, w = zip(*items, strict=True)
-        return {"image": np.stack(img), "boxes": np.stack(boxes).astype(np.float32),
+        # one float conversion for the batch: the same values as item()'s, image by image
+        return {"image": to_tensor_array(np.stack(img)),
+                "boxes": np.stack(boxes).astype(np.float32),
                 "mask": np.stack(mask), "y": np.stack(y).astype(np.float32),
                 "weight": np.asarray(w, np.float32)}

@@ -1,6 +1,9 @@
 """Metrics as the OIA code computes them (docs/CONTRACTS.md, Metrics), plus uncertainty quality.
 
-Everything here is pure numpy/scikit-learn: arrays in, numbers out.
+Everything here is pure numpy: arrays in, numbers out. The definitions are scikit-learn's
+calls, as the OIA code makes them; this module computes the same numbers without importing
+scikit-learn (seconds of start-up for every ``train``, ``audit`` and ``evaluate``), and
+``tests/test_metrics.py`` checks each against scikit-learn on random and degenerate inputs.
 
 Definitions (threshold 0.5; ``yhat = p > 0.5``):
 
@@ -26,7 +29,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-from sklearn.metrics import f1_score, precision_score, recall_score, roc_auc_score
 
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS, LabelMap
 
@@ -72,13 +74,76 @@ def decide(p: np.ndarray) -> np.ndarray:
     return (np.asarray(p) > THRESHOLD).astype(np.int8)
 
 
+def _divide(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """``num / den`` with 0 where ``den`` is 0 (scikit-learn's ``zero_division=0``)."""
+    num = np.asarray(num, dtype=np.float64)
+    den = np.asarray(den, dtype=np.float64)
+    out = np.zeros(np.broadcast(num, den).shape)
+    np.divide(num, den, out=out, where=den != 0)
+    return out
+
+
+def f1_per_label(y: np.ndarray, yhat: np.ndarray) -> np.ndarray:
+    """``f1_score(y, yhat, average=None, zero_division=0)``: 2·TP / (|y| + |ŷ|) per column."""
+    y, yhat = np.asarray(y, bool), np.asarray(yhat, bool)
+    return _divide(2 * (y & yhat).sum(axis=0), y.sum(axis=0) + yhat.sum(axis=0))
+
+
+def samples_prf(y: np.ndarray, yhat: np.ndarray) -> tuple[float, float, float]:
+    """Sample-averaged ``(precision, recall, F1)`` with ``zero_division=0``, as scikit-learn's
+    ``*_score(y, yhat, average="samples", zero_division=0)``: an image with no true and no
+    predicted label scores 0 on all three."""
+    y, yhat = np.asarray(y, bool), np.asarray(yhat, bool)
+    tp = (y & yhat).sum(axis=1)
+    t, pr = y.sum(axis=1), yhat.sum(axis=1)
+    return (float(_divide(tp, pr).mean()), float(_divide(tp, t).mean()),
+            float(_divide(2 * tp, t + pr).mean()))
+
+
+def roc_auc(y: np.ndarray, score: np.ndarray) -> float:
+    """Binary AUROC (``roc_auc_score``): the probability that a random positive scores above a
+    random negative, ties counting one half; exact (integer counts, one division). NaN when
+    only one class is present."""
+    y = np.asarray(y, dtype=bool).ravel()
+    s = np.asarray(score, dtype=np.float64).ravel()
+    if y.shape != s.shape:
+        raise ValueError(f"labels and scores differ in size: {y.size} vs {s.size}")
+    if np.isnan(s).any():
+        raise ValueError("scores contain NaN")
+    n_pos = int(y.sum())
+    n_neg = y.size - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(s, kind="stable")
+    s, y = s[order], y[order]
+    start = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])  # groups of tied scores
+    pos = np.add.reduceat(y.astype(np.int64), start)
+    neg = np.diff(np.r_[start, y.size]) - pos
+    below = np.cumsum(neg) - neg  # negatives scored below each group
+    twice_u = int((pos * (2 * below + neg)).sum())
+    return twice_u / (2 * n_pos * n_neg)
+
+
+def roc_points(y: np.ndarray, score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(fpr, tpr)`` of the ROC curve, one point per distinct score from the highest down,
+    starting at (0, 0): ``roc_curve``'s points (before it drops collinear ones)."""
+    y = np.asarray(y, dtype=bool).ravel()
+    s = np.asarray(score, dtype=np.float64).ravel()
+    order = np.argsort(-s, kind="stable")
+    s, y = s[order], y[order]
+    last = np.r_[np.flatnonzero(s[1:] != s[:-1]), y.size - 1]  # end of each tied group
+    tps = np.cumsum(y)[last]
+    fps = last + 1 - tps
+    return (np.r_[0.0, fps / max(1, y.size - int(y.sum()))],
+            np.r_[0.0, tps / max(1, int(y.sum()))])
+
+
 def auroc(errors: np.ndarray, score: np.ndarray) -> float:
     """AUROC of ``score`` for ``errors`` (bool); NaN if only one class is present."""
     e = np.asarray(errors, dtype=bool).ravel()
-    s = np.asarray(score, dtype=np.float64).ravel()
-    if e.size == 0 or e.all() or not e.any():
+    if e.size == 0:
         return float("nan")
-    return float(roc_auc_score(e, s))
+    return roc_auc(e, score)
 
 
 def ece(y: np.ndarray, p: np.ndarray, n_bins: int = ECE_BINS) -> float:
@@ -131,18 +196,14 @@ def risk_coverage(errors: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray | f
 def _group_metrics(prefix: str, y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
     out: dict[str, float] = {}
     nonempty = y.any(axis=1)
-    out[f"{prefix}_F1all"] = float(f1_score(y, yhat, average="samples", zero_division=0))
+    precision, recall, f1all = samples_prf(y, yhat)
+    out[f"{prefix}_F1all"] = f1all
     out[f"{prefix}_F1all_nonempty"] = (
-        float(f1_score(y[nonempty], yhat[nonempty], average="samples", zero_division=0))
-        if nonempty.any()
-        else float("nan")
-    )
+        samples_prf(y[nonempty], yhat[nonempty])[2] if nonempty.any() else float("nan"))
     out[f"{prefix}_accuracy"] = float((y == yhat).mean())
     out[f"{prefix}_subset_accuracy"] = float((y == yhat).all(axis=1).mean())
-    out[f"{prefix}_precision"] = float(
-        precision_score(y, yhat, average="samples", zero_division=0)
-    )
-    out[f"{prefix}_recall"] = float(recall_score(y, yhat, average="samples", zero_division=0))
+    out[f"{prefix}_precision"] = precision
+    out[f"{prefix}_recall"] = recall
     return out
 
 
@@ -171,7 +232,7 @@ def classification_table(
     yhat = decide(p)
     ya, yr = y[:, :N_ACTIONS], y[:, N_ACTIONS:]
     pa, pr = yhat[:, :N_ACTIONS], yhat[:, N_ACTIONS:]
-    f1 = f1_score(y, yhat, average=None, zero_division=0)
+    f1 = f1_per_label(y, yhat)
     out: dict[str, float] = {"n_images": float(y.shape[0])}
     for code, v in zip(label_map.codes, f1, strict=True):
         out[f"F1_{code}"] = float(v)

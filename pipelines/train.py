@@ -50,6 +50,7 @@ from bddoia_tools.tables import (
 from model.config import ModelConfig, label_route
 from model.registry import create_model
 from pipelines import audit as A
+from pipelines import metrics as M
 from pipelines.train_config import (  # noqa: F401 (re-exported: the config of train())
     ARCH_FIELDS,
     MONITORS,
@@ -245,9 +246,7 @@ def init_weights_from(model, ckpt: dict, *, sp_perturb: float = 0.0, seed: int =
 
 def _val_auc(y: np.ndarray, p: np.ndarray) -> float:
     """Mean AUROC of ``p`` over labels with both classes present in ``y``."""
-    from sklearn.metrics import roc_auc_score
-
-    vals = [roc_auc_score(y[:, j], p[:, j]) for j in range(y.shape[1])
+    vals = [M.roc_auc(y[:, j], p[:, j]) for j in range(y.shape[1])
             if 0 < y[:, j].sum() < len(y)]
     return float(np.mean(vals)) if vals else float("nan")
 
@@ -448,7 +447,6 @@ def _train(config: TrainConfig, on_epoch, init_ckpt: dict | None, on_start=None)
 
     from model.checkpoint import load_checkpoint, load_weights, save_checkpoint
     from model.detector import file_sha256
-    from pipelines import metrics as M
     from pipelines.data import (
         ImageItems,
         ImageStore,

@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from bddoia_tools.tables import write_bytes_atomic
-from pipelines.metrics import ece, reliability_bins, risk_coverage
+from pipelines.metrics import ece, reliability_bins, risk_coverage, roc_points
 
 #: One colour per split / run, in a fixed order so a split keeps its colour across figures.
 PALETTE: tuple[str, ...] = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
@@ -273,8 +273,6 @@ def error_roc_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
         curves: name (with its AUROC, e.g. ``"actions (0.81)"``) -> ``(errors, score)``.
         path: PNG to write.
     """
-    from sklearn.metrics import roc_curve
-
     fig = _new_figure(5.2, 3.6)
     ax = fig.add_subplot()
     drawn = False
@@ -282,7 +280,7 @@ def error_roc_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
         e = np.asarray(errors, dtype=bool).ravel()
         if e.all() or not e.any():
             continue
-        fpr, tpr, _ = roc_curve(e, np.asarray(score, dtype=float).ravel())
+        fpr, tpr = roc_points(e, score)
         ax.plot(fpr, tpr, color=PALETTE[i % len(PALETTE)], lw=1.6, label=name)
         drawn = True
     if drawn:

@@ -394,6 +394,27 @@ def test_proposals_scaled_and_padded(toy):
     assert (pr.boxes[0, n:] == 0).all()
 
 
+def test_proposals_order_ties_cut_and_repeated_names(toy):
+    """Best score first, ties in table order, NaN last, cut at max_proposals; an image listed
+    twice gets its boxes twice; an unknown size is read from the image (96x64 here)."""
+    from pipelines.data import SplitData, load_split, proposals_from_table
+
+    d = load_split(toy, "val")
+    a, b = d.file_names[0], d.file_names[1]
+    tab = pd.concat([d.table.iloc[[0, 1, 0]], d.table.iloc[[2]]], ignore_index=True)
+    tab.loc[1, "width"] = np.nan
+    data = SplitData("val", tab, d.root, d.path, np.zeros((4, 25), np.int8))
+    box = {"split": ["val"] * 6 + ["train"], "file_name": [a, b, a, a, a, b, b],
+           "x1": [1, 10, 2, 3, 4, 20, 30], "y1": [0] * 7, "x2": [5] * 7, "y2": [6] * 7,
+           "score": [0.5, 0.1, 0.9, 0.5, np.nan, 0.7, 1.0]}
+    pr = proposals_from_table(data, pd.DataFrame(box), (192, 128), 3, "t")
+    assert pr.mask.tolist() == [[True] * 3, [True, True, False], [True] * 3, [False] * 3]
+    # image a: 0.9 (x1 2), then the two 0.5 in table order (1, 3); NaN (4) is cut
+    assert (pr.boxes[0, :, 0] / 2).tolist() == [2, 1, 3] == (pr.boxes[2, :, 0] / 2).tolist()
+    assert (pr.boxes[1, :2, 0] / 2).tolist() == [20, 10]  # the train row is not val's
+    assert pr.boxes[1, 0].tolist() == [40, 0, 10, 12] and (pr.boxes[3] == 0).all()
+
+
 def test_reweight_vector_and_augmentation_entries(toy):
     from bddoia_tools.errors import ManifestError
     from pipelines.data import augmentation_entries, load_split, reweight_vector
