@@ -18,6 +18,16 @@ a run started from the repository root measured this checkout twice).
 
 The machine's load average is printed before every measurement: on a machine shared with other
 work, "quiet" means "without our two busy processes", and the numbers mean only that.
+
+A shared host's speed drifts by tens of percent within minutes (this project's 2-core machine:
+the same synth stage took 11 s and 17.5 s half an hour apart), so one run per checkout can
+invert a small gain. ``--rounds K`` runs each mode K times per checkout, interleaved in ABBA
+order (this, baseline, baseline, this, ...) so that a steady drift cancels, and prints the
+median of each column and the median of the per-round ratios baseline / this (> 1: this
+checkout is faster). ``--modes quiet`` skips the busy runs.
+
+    python benchmarks/bench_demo.py --what train --epochs 4 --baseline-src /tmp/base \
+        --rounds 3 --modes quiet
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -92,29 +103,43 @@ def command(a, work: Path, src: Path, tag: str) -> list[str]:
             "--cache-dir", str(work / "runs" / f"{tag}-cache"), "--force"]
 
 
-def measure(a, work: Path, name: str, src: Path) -> dict:
+def run_once(a, work: Path, name: str, src: Path, mode: str, k: int) -> dict:
+    """One timed run of checkout ``src`` in ``mode`` (quiet or busy); round ``k``."""
     env = _env(src)
     check_imports_from(src)
     cpus = set(sorted(os.sched_getaffinity(0))[:2]) if a.pin else None
-    row = {"checkout": name}
-    for mode in ("quiet", "busy"):
-        load = os.getloadavg()
-        spinners = []
-        if mode == "busy":
-            spinners = [subprocess.Popen([sys.executable, "-c", SPIN], preexec_fn=_pin(cpus))
-                        for _ in range(2)]
-            time.sleep(1.0)
-        try:
-            wall, cpu = timed(command(a, work, src, f"{name}-{mode}"), env,
-                              work / f"{name}-{mode}.log", cpus, cwd=src)
-        finally:
-            for s in spinners:
-                s.kill()
-                s.wait()
-        row[mode] = {"wall": wall, "cpu": cpu, "load": load}
-        print(f"  {name:9s} {mode:5s}: wall {wall:7.1f} s, cpu {cpu:7.1f} s "
-              f"(load average at start {load[0]:.2f})", flush=True)
-    return row
+    load = os.getloadavg()
+    spinners = []
+    if mode == "busy":
+        spinners = [subprocess.Popen([sys.executable, "-c", SPIN], preexec_fn=_pin(cpus))
+                    for _ in range(2)]
+        time.sleep(1.0)
+    tag = f"{name}-{mode}" if a.rounds == 1 else f"{name}-{mode}-{k}"
+    try:
+        wall, cpu = timed(command(a, work, src, tag), env, work / f"{tag}.log", cpus, cwd=src)
+    finally:
+        for s in spinners:
+            s.kill()
+            s.wait()
+    round_ = f" round {k + 1}/{a.rounds}" if a.rounds > 1 else ""
+    print(f"  {name:9s} {mode:5s}{round_}: wall {wall:7.1f} s, cpu {cpu:7.1f} s "
+          f"(load average at start {load[0]:.2f})", flush=True)
+    return {"wall": wall, "cpu": cpu, "load": load[0]}
+
+
+def measure_all(a, work: Path, checkouts: list[tuple[str, Path]]) -> dict:
+    """``{(name, mode): [run, ...]}``, rounds interleaved ABBA across the checkouts."""
+    runs: dict = {}
+    for mode in a.modes:
+        for k in range(a.rounds):
+            order = checkouts if k % 2 == 0 else checkouts[::-1]
+            for name, src in order:
+                runs.setdefault((name, mode), []).append(run_once(a, work, name, src, mode, k))
+    return runs
+
+
+def _median(runs: list[dict], key: str) -> float:
+    return statistics.median(r[key] for r in runs)
 
 
 def main() -> None:
@@ -130,7 +155,15 @@ def main() -> None:
                     help="another checkout to run the same way (e.g. main before this change)")
     ap.add_argument("--pin", action="store_true",
                     help="pin the run and the busy processes to the same 2 CPUs")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="runs per checkout and mode, interleaved ABBA; medians are printed")
+    ap.add_argument("--modes", default="quiet,busy", help="quiet, busy or both (default)")
     a = ap.parse_args()
+    a.modes = [m.strip() for m in a.modes.split(",") if m.strip()]
+    if not a.modes or set(a.modes) - {"quiet", "busy"}:
+        ap.error("--modes takes quiet, busy or quiet,busy")
+    if a.rounds < 1:
+        ap.error("--rounds must be >= 1")
     a.work = a.work.resolve()  # the children run in the checkout they import
     sys.path.insert(0, str(HERE))
     from bddoia_tools.demo import DemoConfig
@@ -147,26 +180,43 @@ def main() -> None:
     print(f"{what}; {os.cpu_count()} CPUs, {len(os.sched_getaffinity(0))} in this process's "
           f"affinity{', pinned to 2' if a.pin else ''}; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
-    rows = [measure(a, a.work, "this", HERE)]
+    checkouts = [("this", HERE)]
     if a.baseline_src is not None:
-        rows.append(measure(a, a.work, "baseline", a.baseline_src.resolve()))
-    print("\n" + "".join(c.rjust(13) for c in (
-        "checkout", "quiet wall s", "busy wall s", "wall ratio", "quiet cpu s", "busy cpu s",
-        "cpu ratio", "load q/b")))
-    for r in rows:
-        q, b = r["quiet"], r["busy"]
-        print(r["checkout"].rjust(13) + "".join(f"{v:13.2f}" for v in (
-            q["wall"], b["wall"], b["wall"] / q["wall"], q["cpu"], b["cpu"],
-            b["cpu"] / q["cpu"])) + f"{q['load'][0]:7.1f}/{b['load'][0]:.1f}".rjust(13))
+        checkouts.append(("baseline", a.baseline_src.resolve()))
+    runs = measure_all(a, a.work, checkouts)
+    med = "median of " + str(a.rounds) + " " if a.rounds > 1 else ""
+    cols = ["checkout"]
+    for m in a.modes:
+        cols += [f"{m} wall s", f"{m} cpu s"]
+    if len(a.modes) == 2:
+        cols += ["wall ratio", "cpu ratio"]
+    print(f"\n{med}".rstrip() + ("" if not med else ":"))
+    print("".join(c.rjust(13) for c in cols))
+    for name, _ in checkouts:
+        vals = []
+        for m in a.modes:
+            vals += [_median(runs[(name, m)], "wall"), _median(runs[(name, m)], "cpu")]
+        if len(a.modes) == 2:
+            vals += [vals[2] / vals[0], vals[3] / vals[1]]
+        print(name.rjust(13) + "".join(f"{v:13.2f}" for v in vals))
+    if a.baseline_src is not None:
+        for m in a.modes:
+            ratios = [b["wall"] / t["wall"] for t, b in zip(runs[("this", m)],
+                                                             runs[("baseline", m)], strict=True)]
+            cpu = [b["cpu"] / t["cpu"] for t, b in zip(runs[("this", m)],
+                                                       runs[("baseline", m)], strict=True)]
+            print(f"{m}: baseline / this, wall {statistics.median(ratios):.3f} (rounds: "
+                  f"{', '.join(f'{r:.3f}' for r in ratios)}), CPU {statistics.median(cpu):.3f} "
+                  f"({', '.join(f'{r:.3f}' for r in cpu)}); > 1: this checkout is faster")
     print("\ntargets: wall ratio <= 3 (fair share beside two busy processes on 2 CPUs: 2), "
           "cpu ratio ~1 (no spinning); demo <= 180 s quiet, <= 360 s busy on 2 cores")
-    if a.what == "demo":
-        q, b = rows[0]["quiet"]["wall"], rows[0]["busy"]["wall"]
+    if a.what == "demo" and len(a.modes) == 2:
+        q = _median(runs[("this", "quiet")], "wall")
+        b = _median(runs[("this", "busy")], "wall")
         print(f"this checkout: quiet {q:.0f} s ({'met' if q <= 180 else 'not met'}), busy "
               f"{b:.0f} s ({'met' if b <= 360 else 'not met'}), ratio {b / q:.2f} "
               f"({'met' if b / q <= 3 else 'not met'}); 'quiet' = without our two busy "
               f"processes, at the load average printed above")
-
 
 if __name__ == "__main__":
     main()

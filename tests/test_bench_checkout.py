@@ -42,3 +42,29 @@ def test_a_folder_without_the_package_is_refused(tmp_path):
     ck = _helper()
     with pytest.raises(SystemExit, match="not from that checkout"):
         ck.check_imports_from(tmp_path)
+
+
+def test_bench_demo_rounds_interleave_abba(monkeypatch):
+    """``--rounds K`` alternates the checkouts' order every round, so that a host that drifts
+    steadily faster or slower favours neither; every (checkout, mode) gets K runs."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("bench_demo", ROOT / "benchmarks" /
+                                                  "bench_demo.py")
+    bd = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bd)
+    calls = []
+
+    def fake(a, work, name, src, mode, k):
+        calls.append((mode, k, name))
+        return {"wall": float(len(calls)), "cpu": 1.0, "load": 0.0}
+
+    monkeypatch.setattr(bd, "run_once", fake)
+    a = type("A", (), {"modes": ["quiet", "busy"], "rounds": 3})()
+    runs = bd.measure_all(a, Path("."), [("this", ROOT), ("baseline", ROOT)])
+    names = [n for _, _, n in calls]
+    assert names == ["this", "baseline", "baseline", "this", "this", "baseline"] * 2
+    assert [m for m, _, _ in calls] == ["quiet"] * 6 + ["busy"] * 6
+    assert {key: len(v) for key, v in runs.items()} == {
+        ("this", "quiet"): 3, ("baseline", "quiet"): 3, ("this", "busy"): 3,
+        ("baseline", "busy"): 3}
+    assert bd._median(runs[("this", "quiet")], "wall") == 4.0  # runs 1, 4, 5
