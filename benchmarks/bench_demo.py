@@ -184,13 +184,12 @@ def main() -> None:
     if a.baseline_src is not None:
         checkouts.append(("baseline", a.baseline_src.resolve()))
     runs = measure_all(a, a.work, checkouts)
-    med = "median of " + str(a.rounds) + " " if a.rounds > 1 else ""
     cols = ["checkout"]
     for m in a.modes:
         cols += [f"{m} wall s", f"{m} cpu s"]
     if len(a.modes) == 2:
         cols += ["wall ratio", "cpu ratio"]
-    print(f"\n{med}".rstrip() + ("" if not med else ":"))
+    print(f"\nmedian of {a.rounds} rounds:" if a.rounds > 1 else "")
     print("".join(c.rjust(13) for c in cols))
     for name, _ in checkouts:
         vals = []
@@ -201,13 +200,13 @@ def main() -> None:
         print(name.rjust(13) + "".join(f"{v:13.2f}" for v in vals))
     if a.baseline_src is not None:
         for m in a.modes:
-            ratios = [b["wall"] / t["wall"] for t, b in zip(runs[("this", m)],
-                                                             runs[("baseline", m)], strict=True)]
-            cpu = [b["cpu"] / t["cpu"] for t, b in zip(runs[("this", m)],
-                                                       runs[("baseline", m)], strict=True)]
-            print(f"{m}: baseline / this, wall {statistics.median(ratios):.3f} (rounds: "
-                  f"{', '.join(f'{r:.3f}' for r in ratios)}), CPU {statistics.median(cpu):.3f} "
-                  f"({', '.join(f'{r:.3f}' for r in cpu)}); > 1: this checkout is faster")
+            pairs = list(zip(runs[("this", m)], runs[("baseline", m)], strict=True))
+            text = []
+            for key in ("wall", "cpu"):
+                r = [b[key] / t[key] for t, b in pairs]
+                text.append(f"{key} {statistics.median(r):.3f} (rounds: "
+                            f"{', '.join(f'{x:.3f}' for x in r)})")
+            print(f"{m}: baseline / this, {', '.join(text)}; > 1: this checkout is faster")
     print("\ntargets: wall ratio <= 3 (fair share beside two busy processes on 2 CPUs: 2), "
           "cpu ratio ~1 (no spinning); demo <= 180 s quiet, <= 360 s busy on 2 cores")
     if a.what == "demo" and len(a.modes) == 2:

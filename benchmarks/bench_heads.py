@@ -35,6 +35,8 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_phase2 import prepare  # the same data recipe as the phase-2 benchmark
 
+from pipelines.metrics import f1_per_label, roc_counts, samples_prf
+
 #: The EDL objective before issue 13's logit BCE (softplus evidence, no logit BCE): the base
 #: of the earlier screen, spelled out so a variant keeps its meaning when the defaults move.
 SOFTPLUS = {"head": "edl", "evidence": "softplus", "logit_bce": 0.0}
@@ -81,22 +83,6 @@ METRICS = ("F1_F", "F1_S", "F1_L", "F1_R", "action_F1all", "reason_F1all")
 RANKING = ("auc_L", "auc_R", "auc_mean", "auc_expl", "auroc_u_errors")
 
 
-def f1_per_label(y: np.ndarray, yhat: np.ndarray) -> np.ndarray:
-    """``(L,)`` F1 of each column, 0 where a column has no positive in ``y`` nor ``yhat``."""
-    y, yhat = y.astype(bool), yhat.astype(bool)
-    tp = (y & yhat).sum(0)
-    den = y.sum(0) + yhat.sum(0)
-    return np.where(den > 0, 2.0 * tp / np.maximum(den, 1), 0.0)
-
-
-def f1_samples(y: np.ndarray, yhat: np.ndarray) -> float:
-    """Mean per-image F1 (sklearn's ``average="samples"``, ``zero_division=0``): F1all."""
-    y, yhat = y.astype(bool), yhat.astype(bool)
-    tp = (y & yhat).sum(1)
-    den = y.sum(1) + yhat.sum(1)
-    return float(np.where(den > 0, 2.0 * tp / np.maximum(den, 1), 0.0).mean())
-
-
 def choose_thresholds(y: np.ndarray, p: np.ndarray, grid: np.ndarray = GRID) -> np.ndarray:
     """``(L,)`` per-label threshold of ``grid`` with the best val F1 (ties: closest to 0.5)."""
     order = np.argsort(np.abs(grid - 0.5), kind="stable")
@@ -109,8 +95,8 @@ def scores(y: np.ndarray, p: np.ndarray, thr: np.ndarray) -> dict[str, float]:
     yhat = p > thr
     f1 = f1_per_label(y, yhat)
     out = {f"F1_{a}": float(f1[i]) for i, a in enumerate(ACTIONS)}
-    out["action_F1all"] = f1_samples(y[:, :4], yhat[:, :4])
-    out["reason_F1all"] = f1_samples(y[:, 4:], yhat[:, 4:])
+    out["action_F1all"] = samples_prf(y[:, :4], yhat[:, :4])[2]
+    out["reason_F1all"] = samples_prf(y[:, 4:], yhat[:, 4:])[2]
     return out
 
 
@@ -118,16 +104,10 @@ def best_f1(y: np.ndarray, p: np.ndarray) -> float:
     """The F1 of one label at its best threshold on these very labels (every distinct ``p``):
     an upper bound, not a result. Beside the val-threshold F1 it tells a gap in ranking from a
     gap in how well a val threshold transfers."""
-    y = y.astype(bool)
-    if not y.any():
+    tps, fps = roc_counts(y, p)
+    if not tps[-1]:
         return float("nan")
-    order = np.argsort(-p, kind="stable")
-    ys, ps = y[order], p[order]
-    tp = np.cumsum(ys)
-    k = np.arange(1, len(ys) + 1)
-    last = np.r_[ps[1:] != ps[:-1], True]  # cut only between distinct scores
-    f1 = 2.0 * tp / (k + y.sum())
-    return float(f1[last].max())
+    return float((2.0 * tps / (tps + fps + tps[-1])).max())
 
 
 def ranking(y: np.ndarray, p: np.ndarray, u: np.ndarray | None) -> dict[str, float]:

@@ -100,42 +100,43 @@ def samples_prf(y: np.ndarray, yhat: np.ndarray) -> tuple[float, float, float]:
             float(_divide(2 * tp, t + pr).mean()))
 
 
-def roc_auc(y: np.ndarray, score: np.ndarray) -> float:
-    """Binary AUROC (``roc_auc_score``): the probability that a random positive scores above a
-    random negative, ties counting one half; exact (integer counts, one division). NaN when
-    only one class is present."""
+def roc_counts(y: np.ndarray, score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative ``(true positives, false positives)`` when everything scored at or above each
+    distinct score is called positive, from the highest score down (ties cut together)."""
     y = np.asarray(y, dtype=bool).ravel()
     s = np.asarray(score, dtype=np.float64).ravel()
     if y.shape != s.shape:
         raise ValueError(f"labels and scores differ in size: {y.size} vs {s.size}")
-    if np.isnan(s).any():
+    if not y.size:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(-s, kind="stable")
+    s, y = s[order], y[order]
+    last = np.r_[np.flatnonzero(s[1:] != s[:-1]), y.size - 1]  # end of each tied group
+    tps = np.cumsum(y, dtype=np.int64)[last]
+    return tps, last + 1 - tps
+
+
+def roc_auc(y: np.ndarray, score: np.ndarray) -> float:
+    """Binary AUROC (``roc_auc_score``): the probability that a random positive scores above a
+    random negative, ties counting one half; exact (integer counts, one division). NaN when
+    only one class is present."""
+    if np.isnan(np.asarray(score, dtype=np.float64)).any():
         raise ValueError("scores contain NaN")
-    n_pos = int(y.sum())
-    n_neg = y.size - n_pos
+    tps, fps = roc_counts(y, score)
+    n_pos, n_neg = (int(tps[-1]), int(fps[-1])) if tps.size else (0, 0)
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = np.argsort(s, kind="stable")
-    s, y = s[order], y[order]
-    start = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])  # groups of tied scores
-    pos = np.add.reduceat(y.astype(np.int64), start)
-    neg = np.diff(np.r_[start, y.size]) - pos
-    below = np.cumsum(neg) - neg  # negatives scored below each group
-    twice_u = int((pos * (2 * below + neg)).sum())
+    pos, neg = np.diff(tps, prepend=0), np.diff(fps, prepend=0)  # per group of tied scores
+    twice_u = int((neg * (2 * (tps - pos) + pos)).sum())  # positives above, ties one half
     return twice_u / (2 * n_pos * n_neg)
 
 
 def roc_points(y: np.ndarray, score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(fpr, tpr)`` of the ROC curve, one point per distinct score from the highest down,
     starting at (0, 0): ``roc_curve``'s points (before it drops collinear ones)."""
-    y = np.asarray(y, dtype=bool).ravel()
-    s = np.asarray(score, dtype=np.float64).ravel()
-    order = np.argsort(-s, kind="stable")
-    s, y = s[order], y[order]
-    last = np.r_[np.flatnonzero(s[1:] != s[:-1]), y.size - 1]  # end of each tied group
-    tps = np.cumsum(y)[last]
-    fps = last + 1 - tps
-    return (np.r_[0.0, fps / max(1, y.size - int(y.sum()))],
-            np.r_[0.0, tps / max(1, int(y.sum()))])
+    tps, fps = roc_counts(y, score)
+    return (np.r_[0.0, fps / max(1, int(fps[-1]) if fps.size else 0)],
+            np.r_[0.0, tps / max(1, int(tps[-1]) if tps.size else 0)])
 
 
 def auroc(errors: np.ndarray, score: np.ndarray) -> float:
