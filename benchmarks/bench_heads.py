@@ -188,6 +188,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1500)
     ap.add_argument("--size", default="160x90")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds FIRST .. FIRST+SEEDS-1 (two processes on one WORK can split the "
+                         "seeds; a last --first-seed 0 --seeds N --reuse prints them all)")
     ap.add_argument("--variants", default="bce,edl", help=f"from {list(VARIANTS)}; first = ref")
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--lr", type=float, default=3e-3)
@@ -205,7 +208,8 @@ def main() -> None:
     splits = prepare(a.work, "clean", a.n, a.size, 0)
     t_all = time.perf_counter()
     rows = []
-    for seed in range(a.seeds):
+    seeds = range(a.first_seed, a.first_seed + a.seeds)
+    for seed in seeds:
         for n in names:
             r = run_one(n, VARIANTS[n], seed, splits, a.work / "clean", a)
             rows.append(r)
@@ -224,7 +228,7 @@ def main() -> None:
             ("test, ranking (AUROC of p) and AUROC(u, errors):", "test_")))
     how = "trainable tiny CNN" if a.trainable else "frozen tiny CNN, cached features"
     head = (f"synth --n {a.n} --size {a.size} --no-defects; {how}; {a.epochs} epochs lr {a.lr:g} "
-            f"x0.1 at {max(1, (2 * a.epochs) // 3)}; batch 16; {a.seeds} seeds; best epoch by "
+            f"x0.1 at {max(1, (2 * a.epochs) // 3)}; batch 16; seeds {seeds.start}..{seeds.stop - 1}; best epoch by "
             f"{a.monitor}; thresholds {a.thresholds}; test; {time.perf_counter() - t_all:.0f} s")
     print(head + "\n" + text)
     df.to_parquet(a.work / "bench_heads.parquet", index=False)

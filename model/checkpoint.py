@@ -106,8 +106,8 @@ def load_checkpoint(path: str | Path, *, require_complete_output: bool = True) -
     except Exception as exc:
         first = str(exc).splitlines()[0] if str(exc) else ""
         raise CheckpointError(
-            f"{p}: cannot load as a safe (weights_only) checkpoint: {type(exc).__name__}: {first}"
-        ) from exc
+            f"{p}: cannot load as a safe (weights_only) checkpoint: {type(exc).__name__}: "
+            f"{first}; give a best.pt or last.pt written by `bddoia train`") from exc
     validate_checkpoint(obj, str(p))
     obj["path"] = str(p)
     return obj

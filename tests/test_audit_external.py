@@ -152,3 +152,27 @@ def test_cli_predictions(tmp_path):
                            str(tmp_path / "splits"), "--out", str(tmp_path / "b")])
     assert bad.exit_code == 1 and "predictions file not found" in bad.output
     assert N_LABELS == 25
+
+
+def test_cli_u_method(tmp_path):
+    """--u-method picks the criterion recorded for the u cut; auc and youden_j give one cut."""
+    from bddoia_tools.cli import cli
+
+    make_audit_fixture(tmp_path)
+    _wide(tmp_path, "beta").to_parquet(tmp_path / "b.parquet", index=False)
+    got = {}
+    for method in ("auc", "youden_j"):
+        res = CliRunner().invoke(cli, ["audit", "--predictions", str(tmp_path / "b.parquet"),
+                                       str(tmp_path / "splits"), "--out", str(tmp_path / method),
+                                       "--no-augment", "--u-method", method])
+        assert res.exit_code == 0, res.output
+        thr = _read(tmp_path / method, "thresholds").set_index("name")
+        got[method] = thr.loc["u_threshold"]
+    assert got["auc"]["method"] == "auc" and got["youden_j"]["method"] == "youden_j"
+    assert got["auc"]["value"] == got["youden_j"]["value"]
+    # AUC = (1 + J) / 2 of the same cut
+    assert got["auc"]["criterion_value"] == pytest.approx((1 + got["youden_j"]["criterion_value"]) / 2)
+    bad = CliRunner().invoke(cli, ["audit", "--predictions", str(tmp_path / "b.parquet"),
+                                   str(tmp_path / "splits"), "--out", str(tmp_path / "x"),
+                                   "--u-method", "median"])
+    assert bad.exit_code == 2 and "auc" in bad.output

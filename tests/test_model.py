@@ -131,7 +131,7 @@ def test_save_load_identical_outputs_and_refusals(tmp_path):
         restore_model(ck, label_map=load_label_map(lm_file))
     # not a checkpoint / unsafe pickles
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot load as a safe"):
+    with pytest.raises(CheckpointError, match=r"cannot load as a safe.*written by `bddoia train`"):
         load_checkpoint(tmp_path / "junk.pt")
     torch.save({"x": object.__new__(ModelConfig)}, tmp_path / "unsafe.pt")
     with pytest.raises(CheckpointError, match="weights_only"):

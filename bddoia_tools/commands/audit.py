@@ -38,7 +38,12 @@ from bddoia_tools.schema import SPLITS
 @click.option("--splits", "splits", default=",".join(SPLITS), show_default=True,
               callback=splits_callback, help="Splits to audit (val is also scored to fit thresholds).")
 @click.option("--u-threshold", type=float, default=None,
-              help="Fix the u threshold instead of Youden's J on val.")
+              help="Fix the u threshold instead of choosing it on val (--u-method).")
+@click.option("--u-method", type=click.Choice(["auc", "youden_j"]), default="auc",
+              show_default=True,
+              help="How the u threshold is chosen on val: the cut with the highest AUC of "
+                   "'u_score >= t flags a wrong image' (the paper's), or Youden's J = TPR - FPR "
+                   "(the same cut; the thresholds table records J instead of the AUC).")
 @click.option("--h-threshold", type=float, default=None,
               help="Fix the data-entropy threshold (bits) instead of a val quantile.")
 @click.option("--h-quantile", type=float, default=0.9, show_default=True,
@@ -69,7 +74,7 @@ from bddoia_tools.schema import SPLITS
 @force_option
 def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | None, out: Path,
           splits: tuple[str, ...],
-          u_threshold: float | None, h_threshold: float | None, h_quantile: float, scope: str,
+          u_threshold: float | None, u_method: str, h_threshold: float | None, h_quantile: float, scope: str,
           no_augment: bool, augment_max: int | None, folds: int, shard: tuple[int, int],
           manifest: Path | None, clean_report: Path | None, cache_dir: Path | None,
           batch_size: int, device: str, rebuild_db: bool, force: bool) -> None:
@@ -80,7 +85,8 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
     inherently_ambiguous, model_does_not_know, duplicate_label_conflict, rule_violation),
     thresholds and training_dynamics (with --folds) under AUDIT/ as Parquet,
     and AUDIT/audit.duckdb with views over them and the clean manifest (see docs/AUDIT.md).
-    Thresholds are chosen on val: u by Youden's J, H by an upper quantile.
+    Thresholds are chosen on val: u by the highest AUC (the paper's rule), H by an upper
+    quantile.
 
     \b
     Example:
@@ -108,7 +114,8 @@ def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | 
     from pipelines.train import fold_run  # --folds with a trainable backbone
     from reports.db import build_database  # lazy: duckdb
 
-    rules = AuditRules(scope=scope, u_threshold=u_threshold, h_threshold=h_threshold,
+    rules = AuditRules(scope=scope, u_threshold=u_threshold, u_method=u_method,
+                       h_threshold=h_threshold,
                        h_quantile=h_quantile, augment_max=augment_max)
     config = AuditConfig(checkpoint=checkpoint, splits_dir=splits_dir, out=out, splits=splits,
                          rules=rules, augment=not no_augment, shard=shard, folds=folds,

@@ -18,8 +18,9 @@ Image-level scores. ``scope`` (default ``"actions"``) names the labels that scor
 ``u_score`` / ``h_score`` are the mean u / H over them and an image is ``wrong`` when any of them
 is predicted wrong (ŷ = p > 0.5). ``uncertain = u_score >= u_threshold`` and
 ``high_entropy = h_score >= h_threshold``. Thresholds are chosen on the validation split:
-u by Youden's J (the ``u_score`` cut that maximises TPR − FPR for telling wrong from right
-validation images), H as an upper quantile of the validation ``h_score``; both can be overridden.
+u by the highest validation AUC, the paper's rule (the ``u_score`` cut that maximises
+(TPR + 1 − FPR) / 2 for telling wrong from right validation images: the same cut as Youden's J,
+``u_method="youden_j"``), H as an upper quantile of the validation ``h_score``; both can be overridden.
 
 Everything above is pure (arrays in, Arrow tables out) and is what phase 2's ``--audit-every``
 calls through :func:`recompute_tables`. :func:`run_audit` is the I/O edge: it reads the splits,
