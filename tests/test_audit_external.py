@@ -176,3 +176,11 @@ def test_cli_u_method(tmp_path):
                                    str(tmp_path / "splits"), "--out", str(tmp_path / "x"),
                                    "--u-method", "median"])
     assert bad.exit_code == 2 and "auc" in bad.output
+    # the command's choices are the pipeline's (the CLI spells them out to stay import-light)
+    import click
+
+    from pipelines.audit.config import U_METHODS
+
+    audit_cmd = cli.get_command(click.Context(cli), "audit")
+    opt = next(o for o in audit_cmd.params if o.name == "u_method")
+    assert tuple(opt.type.choices) == U_METHODS
