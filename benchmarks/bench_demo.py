@@ -138,6 +138,15 @@ def measure_all(a, work: Path, checkouts: list[tuple[str, Path]]) -> dict:
     return runs
 
 
+def parse_modes(text: str) -> list[str]:
+    """``--modes`` as a list, quiet before busy whatever the order given (the table's ratio
+    columns are busy / quiet); empty when it names anything else."""
+    asked = {m.strip() for m in text.split(",") if m.strip()}
+    if not asked or asked - {"quiet", "busy"}:
+        return []
+    return [m for m in ("quiet", "busy") if m in asked]
+
+
 def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
@@ -159,8 +168,8 @@ def main() -> None:
                     help="runs per checkout and mode, interleaved ABBA; medians are printed")
     ap.add_argument("--modes", default="quiet,busy", help="quiet, busy or both (default)")
     a = ap.parse_args()
-    a.modes = [m.strip() for m in a.modes.split(",") if m.strip()]
-    if not a.modes or set(a.modes) - {"quiet", "busy"}:
+    a.modes = parse_modes(a.modes)
+    if not a.modes:
         ap.error("--modes takes quiet, busy or quiet,busy")
     if a.rounds < 1:
         ap.error("--rounds must be >= 1")
@@ -216,6 +225,7 @@ def main() -> None:
               f"{b:.0f} s ({'met' if b <= 360 else 'not met'}), ratio {b / q:.2f} "
               f"({'met' if b / q <= 3 else 'not met'}); 'quiet' = without our two busy "
               f"processes, at the load average printed above")
+
 
 if __name__ == "__main__":
     main()

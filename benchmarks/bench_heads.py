@@ -228,8 +228,9 @@ def main() -> None:
             ("test, ranking (AUROC of p) and AUROC(u, errors):", "test_")))
     how = "trainable tiny CNN" if a.trainable else "frozen tiny CNN, cached features"
     head = (f"synth --n {a.n} --size {a.size} --no-defects; {how}; {a.epochs} epochs lr {a.lr:g} "
-            f"x0.1 at {max(1, (2 * a.epochs) // 3)}; batch 16; seeds {seeds.start}..{seeds.stop - 1}; best epoch by "
-            f"{a.monitor}; thresholds {a.thresholds}; test; {time.perf_counter() - t_all:.0f} s")
+            f"x0.1 at {max(1, (2 * a.epochs) // 3)}; batch 16; seeds {seeds.start}..{seeds.stop - 1}; "
+            f"best epoch by {a.monitor}; thresholds {a.thresholds}; test; "
+            f"{time.perf_counter() - t_all:.0f} s")
     print(head + "\n" + text)
     df.to_parquet(a.work / "bench_heads.parquet", index=False)
     (a.work / "bench_heads.json").write_text(json.dumps({"setup": head, "table": text,

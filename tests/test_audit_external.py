@@ -3,6 +3,7 @@ exactly; probabilities only give p and H, null columns for what needs Beta, and 
 
 from __future__ import annotations
 
+import click
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
@@ -13,6 +14,7 @@ from test_audit import _evidence, config, fake_predictor, make_audit_fixture
 from bddoia_tools.errors import PredictionsError
 from bddoia_tools.labels import LABEL_CODES, N_LABELS
 from pipelines import audit as A
+from pipelines.audit.config import U_METHODS
 from pipelines.audit.external import MISSING_NOTICE, NO_SEARCH_NOTICE, read_predictions
 
 SPLITS = ("train", "val", "test")
@@ -171,16 +173,13 @@ def test_cli_u_method(tmp_path):
     assert got["auc"]["method"] == "auc" and got["youden_j"]["method"] == "youden_j"
     assert got["auc"]["value"] == got["youden_j"]["value"]
     # AUC = (1 + J) / 2 of the same cut
-    assert got["auc"]["criterion_value"] == pytest.approx((1 + got["youden_j"]["criterion_value"]) / 2)
+    j = got["youden_j"]["criterion_value"]
+    assert got["auc"]["criterion_value"] == pytest.approx((1 + j) / 2)
     bad = CliRunner().invoke(cli, ["audit", "--predictions", str(tmp_path / "b.parquet"),
                                    str(tmp_path / "splits"), "--out", str(tmp_path / "x"),
                                    "--u-method", "median"])
     assert bad.exit_code == 2 and "auc" in bad.output
     # the command's choices are the pipeline's (the CLI spells them out to stay import-light)
-    import click
-
-    from pipelines.audit.config import U_METHODS
-
     audit_cmd = cli.get_command(click.Context(cli), "audit")
     opt = next(o for o in audit_cmd.params if o.name == "u_method")
     assert tuple(opt.type.choices) == U_METHODS

@@ -68,3 +68,7 @@ def test_bench_demo_rounds_interleave_abba(monkeypatch):
         ("this", "quiet"): 3, ("baseline", "quiet"): 3, ("this", "busy"): 3,
         ("baseline", "busy"): 3}
     assert bd._median(runs[("this", "quiet")], "wall") == 4.0  # runs 1, 4, 5
+    # busy / quiet ratios need quiet first, whatever order --modes names them in
+    assert bd.parse_modes("busy,quiet") == ["quiet", "busy"] == bd.parse_modes(" quiet, busy")
+    assert bd.parse_modes("busy") == ["busy"]
+    assert bd.parse_modes("fast") == [] == bd.parse_modes("")

@@ -74,7 +74,8 @@ from bddoia_tools.schema import SPLITS
 @force_option
 def audit(checkpoint: Path | None, predictions: Path | None, splits_dir: Path | None, out: Path,
           splits: tuple[str, ...],
-          u_threshold: float | None, u_method: str, h_threshold: float | None, h_quantile: float, scope: str,
+          u_threshold: float | None, u_method: str, h_threshold: float | None,
+          h_quantile: float, scope: str,
           no_augment: bool, augment_max: int | None, folds: int, shard: tuple[int, int],
           manifest: Path | None, clean_report: Path | None, cache_dir: Path | None,
           batch_size: int, device: str, rebuild_db: bool, force: bool) -> None:
