@@ -598,7 +598,7 @@ def _find_file_duplicates(
     thumbs = [probes[i].thumb_array() for i in reps]  # type: ignore[union-attr]
     n_cand = len(ii)
     tick("candidates")
-    ii, jj, dd, cd = shortlist(thumbs, ii, jj, dd, near_cfg)
+    ii, jj, dd, cd = shortlist(thumbs, ii, jj, dd, near_cfg, workers=workers)
     tick("prefilter")
     say(f"  {len(ii):,} of {n_cand:,} pass the coarse rank test (at most "
         f"{near_cfg.max_verify_per_image} per image) and are verified on thumbnails")

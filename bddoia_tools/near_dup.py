@@ -255,10 +255,17 @@ def bit_permutations(n_perms: int, seed: int = 0) -> list[np.ndarray]:
 
 def permute_bits(hashes: np.ndarray, perm: np.ndarray) -> np.ndarray:
     """``(N,)`` uint64 whose most significant bit is bit ``perm[0]`` of each hash, and so on."""
-    h = np.ascontiguousarray(hashes, dtype="<u8")
-    bits = np.unpackbits(h.view(np.uint8).reshape(-1, 8), axis=1, bitorder="little")  # (N, 64)
-    out = np.packbits(bits[:, np.asarray(perm)[::-1]], axis=1, bitorder="little")
-    return np.ascontiguousarray(out).view("<u8").ravel().astype(np.uint64)
+    dest = np.empty(64, dtype=np.uint64)  # where each input bit goes
+    dest[np.asarray(perm)] = np.arange(63, -1, -1, dtype=np.uint64)
+    # per input byte, a table of its 256 values' permuted bits; the hash is the OR of 8 look-ups
+    bit_of = (np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1  # (256, 8)
+    h = np.ascontiguousarray(hashes, dtype=np.uint64)
+    out = np.zeros(len(h), dtype=np.uint64)
+    for b in range(8):
+        lut = np.bitwise_or.reduce(np.where(bit_of == 1, np.uint64(1) << dest[8 * b:8 * b + 8],
+                                            np.uint64(0)), axis=1)
+        out |= lut[((h >> np.uint64(8 * b)) & np.uint64(255)).astype(np.intp)]
+    return out
 
 
 def bounded_candidate_pairs(
@@ -334,47 +341,55 @@ def bounded_candidate_pairs(
             keys = sv >> shift
             if direct:  # bucket start and size indexed by the key itself: O(1) per probe
                 ucnt = np.bincount(keys.astype(np.int64), minlength=1 << key_bits)
-                tables.append((v, order, sv, None, np.cumsum(ucnt) - ucnt, ucnt))
+                tables.append((v, order, h[order], sv, None, np.cumsum(ucnt) - ucnt, ucnt))
                 continue
             ustart = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])  # bucket starts
             ucnt = np.diff(np.r_[ustart, n])
-            tables.append((v, order, sv, keys[ustart], ustart, ucnt))
+            tables.append((v, order, h[order], sv, keys[ustart], ustart, ucnt))
+    n_masks = len(masks)
+    caps = np.where(masks == 0, bucket_cap * exact_factor, bucket_cap).astype(np.int64)
     found: list[np.ndarray] = []
     for lo in range(0, n, block):
         idx = np.arange(lo, min(n, lo + block), dtype=np.int64)
+        nb = len(idx)
+        qi = np.tile(idx, n_masks)  # every probe of the block at once, mask-major
+        cap = np.repeat(caps, nb)
+        hq = np.tile(h[idx], n_masks)
         part: list[np.ndarray] = []
-        for v, order, sv, uk, ustart, ucnt in tables:
+        for v, order, hs, sv, uk, ustart, ucnt in tables:
             vq = v[idx]
-            for mask in masks:
-                cap = bucket_cap * (exact_factor if mask == 0 else 1)
-                qk = (vq >> shift) ^ mask
-                if uk is None:
-                    pos = qk.astype(np.int64)
-                    hit = ucnt[pos] > 0
-                else:
-                    pos = np.minimum(np.searchsorted(uk, qk), len(uk) - 1)
-                    hit = uk[pos] == qk
-                qi, start, cnt = idx[hit], ustart[pos[hit]], ucnt[pos[hit]]
-                over = np.flatnonzero(cnt > cap)
-                if len(over):
-                    # the cap images around the query's place in the bucket
-                    at = np.searchsorted(sv, (qk[hit][over] << shift) | (vq[hit][over] & low))
-                    s0, c0 = start[over], cnt[over]
-                    start[over] = np.clip(at - cap // 2, s0, s0 + c0 - cap)
-                    cnt[over] = cap
-                if not cnt.any():
-                    continue
-                rep_i, rep_j = _bucket_pairs(qi, start, cnt, order)
-                keep = rep_i != rep_j
-                rep_i, rep_j = rep_i[keep], rep_j[keep]
-                dist = hamming(h[rep_i], h[rep_j])
-                keep = dist <= radius
-                # (query, distance, partner) packed so one sort ranks each query's partners
-                part.append((rep_i[keep] << pack_q) | (dist[keep] << pack_d) | rep_j[keep])
+            qk = ((vq >> shift)[None, :] ^ masks[:, None]).ravel()
+            if uk is None:
+                pos = qk.astype(np.int64)
+                cnt = ucnt[pos]
+            else:
+                pos = np.minimum(np.searchsorted(uk, qk), len(uk) - 1)
+                cnt = np.where(uk[pos] == qk, ucnt[pos], 0)
+            start = ustart[pos]
+            over = np.flatnonzero(cnt > cap)
+            if len(over):
+                # the cap images around the query's place in the bucket
+                at = np.searchsorted(sv, (qk[over] << shift) | (vq[over % nb] & low))
+                s0, c0, k0 = start[over], cnt[over], cap[over]
+                start[over] = np.clip(at - k0 // 2, s0, s0 + c0 - k0)
+                cnt[over] = k0
+            tot = int(cnt.sum())
+            if not tot:
+                continue
+            # positions read in the table's sorted order, and their Hamming distance
+            flat = np.repeat(start - (np.cumsum(cnt) - cnt), cnt) + np.arange(tot, dtype=np.int64)
+            dist = np.bitwise_count(np.repeat(hq, cnt) ^ hs[flat])
+            keep = np.flatnonzero(dist <= radius)
+            # (query, distance, partner) packed so one sort ranks each query's partners; a
+            # query reading itself (distance 0) is dropped after the de-duplication below
+            part.append((np.repeat(qi, cnt)[keep] << pack_q)
+                        | (dist[keep].astype(np.int64) << pack_d) | order[flat[keep]])
         if not part:
             continue
         code = unique_ints(np.concatenate(part))  # read by several tables/probes
         q, p = code >> pack_q, code & ((1 << pack_d) - 1)
+        other = q != p
+        q, p = q[other], p[other]
         if max_per_image > 0:  # each query keeps its closest partners (distance, then index)
             top = rank_in_runs(q) < max_per_image
             q, p = q[top], p[top]
@@ -570,23 +585,51 @@ def coarse_signatures(thumbs: Sequence[np.ndarray], cfg: NearDupConfig | None = 
     small = np.empty((len(thumbs), n), dtype=np.uint8)
     for k, t in enumerate(thumbs):
         small[k] = cv2.resize(t, cfg.coarse_size, interpolation=cv2.INTER_AREA).ravel()
-    # ranks of each row, all rows at once (stable: ties keep pixel order)
-    ranks = np.argsort(np.argsort(small, axis=1, kind="stable"), axis=1, kind="stable")
-    return (ranks / n).astype(np.float32)
+    # ranks of each row (stable: ties keep pixel order), in blocks of rows to bound memory; the
+    # inverse of the sorting permutation is scattered, not sorted a second time
+    out = np.empty((len(small), n), dtype=np.float32)
+    rows = 8192
+    for k in range(0, len(small), rows):
+        order = np.argsort(small[k : k + rows], axis=1, kind="stable")
+        ranks = np.empty_like(order)
+        np.put_along_axis(ranks, order, np.broadcast_to(np.arange(n), order.shape), axis=1)
+        out[k : k + rows] = ranks / n
+    return out
 
 
-def coarse_distances(sig: np.ndarray, ii: np.ndarray, jj: np.ndarray, batch: int = 16384) -> np.ndarray:
+def coarse_distances(sig: np.ndarray, ii: np.ndarray, jj: np.ndarray, batch: int = 4096,
+                     workers: int = 1) -> np.ndarray:
     """Mean |rank difference| of each pair (vectorised in batches to bound memory).
 
     The ranks are compared as int16 (``sig · n`` are whole numbers), summed exactly in int32
     and divided once: 4.5x faster than float32 means on millions of pairs, and exact.
+    ``workers`` > 1 (0 = the CPUs this process may use) runs the batches in that many threads
+    (numpy's gathers and sums release the GIL; each batch is independent, so a busy machine
+    slows the threads down but never makes them wait on each other); the result does not
+    depend on it.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bddoia_tools.parallel import available_cpus
+
     n = sig.shape[1]
     ranks = np.rint(sig * n).astype(np.int16 if n < 2**15 else np.int32)  # (N, n) ranks 0..n-1
     out = np.empty(len(ii), dtype=np.float64)
-    for k in range(0, len(ii), batch):
-        d = ranks[ii[k : k + batch]] - ranks[jj[k : k + batch]]
-        out[k : k + batch] = np.abs(d).sum(axis=1, dtype=np.int64) / float(n * n)
+
+    def one(k: int) -> None:
+        d = np.take(ranks, ii[k : k + batch], axis=0)
+        np.subtract(d, np.take(ranks, jj[k : k + batch], axis=0), out=d)
+        np.abs(d, out=d)
+        out[k : k + batch] = d.sum(axis=1, dtype=np.int64 if n * n >= 2**31 else np.int32) / float(n * n)
+
+    starts = range(0, len(ii), batch)
+    n_threads = min(workers or available_cpus(), len(starts))
+    if n_threads <= 1:
+        for k in starts:
+            one(k)
+    else:
+        with ThreadPoolExecutor(n_threads) as ex:
+            list(ex.map(one, starts))
     return out
 
 
@@ -643,12 +686,14 @@ def prefilter(
     jj: np.ndarray,
     d: np.ndarray,
     cfg: NearDupConfig | None = None,
+    workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Candidate pairs that pass the coarse rank-signature test (stage 1b)."""
+    """Candidate pairs that pass the coarse rank-signature test (stage 1b); ``workers`` as in
+    :func:`coarse_distances`."""
     cfg = cfg or NearDupConfig()
     if len(ii) == 0:
         return ii, jj, d
-    ok = coarse_distances(coarse_signatures(thumbs, cfg), ii, jj) <= cfg.coarse_threshold
+    ok = coarse_distances(coarse_signatures(thumbs, cfg), ii, jj, workers=workers) <= cfg.coarse_threshold
     return ii[ok], jj[ok], d[ok]
 
 
@@ -692,9 +737,11 @@ def shortlist(
     jj: np.ndarray,
     d: np.ndarray,
     cfg: NearDupConfig | None = None,
+    workers: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Stage 1b: the coarse rank test, then at most ``cfg.max_verify_per_image`` pairs per
-    image (closest coarse distance first).
+    image (closest coarse distance first). ``workers``: threads of the rank test
+    (:func:`coarse_distances`); the result does not depend on it.
 
     Returns:
         ``(ii, jj, d, coarse_distance)`` of the pairs to verify.
@@ -702,7 +749,7 @@ def shortlist(
     cfg = cfg or NearDupConfig()
     if len(ii) == 0:
         return ii, jj, d, np.zeros(0)
-    cd = coarse_distances(coarse_signatures(thumbs, cfg), ii, jj)
+    cd = coarse_distances(coarse_signatures(thumbs, cfg), ii, jj, workers=workers)
     ok = np.flatnonzero(cd <= cfg.coarse_threshold)
     ok = ok[cap_per_image(ii[ok], jj[ok], cd[ok], cfg.max_verify_per_image)]
     return ii[ok], jj[ok], d[ok], cd[ok]
@@ -721,7 +768,7 @@ def find_near_duplicates(
     """
     cfg = cfg or NearDupConfig()
     ii, jj, d = find_candidates(hashes, cfg)
-    ii, jj, d, cd = shortlist(thumbs, ii, jj, d, cfg)
+    ii, jj, d, cd = shortlist(thumbs, ii, jj, d, cfg, workers=workers)
     scores = verify_pairs(thumbs, ii, jj, cfg, workers=workers, zoom=cd <= cfg.zoom_coarse_max)
     ok = scores <= cfg.block_threshold
     return ii[ok], jj[ok], d[ok], scores[ok]

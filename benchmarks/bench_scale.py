@@ -147,7 +147,7 @@ def child(path: Path, variant: str, workers: int, old_max_verify: int) -> dict:
     out["cpu_candidates"] = time.process_time() - c
     out["candidates"] = len(ii)
     t, c = time.perf_counter(), time.process_time()
-    ii, jj, d, cd = shortlist(thumbs, ii, jj, d, cfg)
+    ii, jj, d, cd = shortlist(thumbs, ii, jj, d, cfg, workers=workers)
     out["t_prefilter"] = time.perf_counter() - t
     out["cpu_prefilter"] = time.process_time() - c
     out["to_verify"] = len(ii)

@@ -414,6 +414,34 @@ def test_coarse_distances_are_exact_mean_rank_differences():
             for a, b in zip(ii, jj, strict=True)]
     got = coarse_distances(sig, ii, jj, batch=3)  # batches must not matter
     assert got.tolist() == want and got[3] == 0.0
+    # nor threads: each batch writes its own slice
+    assert coarse_distances(sig, ii, jj, batch=1, workers=2).tolist() == want
+    assert coarse_distances(sig, ii, jj, workers=0).tolist() == want
+
+
+def test_coarse_signatures_equal_double_argsort_with_ties_across_row_blocks():
+    # thumbnails already at the coarse size (the resize is the identity), values 0..3 so most
+    # pixels tie; 8,200 rows cross the 8,192-row block of the scatter
+    rng = np.random.default_rng(4)
+    small = rng.integers(0, 4, (8200, 14, 24), dtype=np.uint8)
+    sig = coarse_signatures(list(small))
+    flat = small.reshape(len(small), -1)
+    want = np.argsort(np.argsort(flat, axis=1, kind="stable"), axis=1, kind="stable") / flat.shape[1]
+    assert sig.dtype == np.float32 and np.array_equal(sig, want.astype(np.float32))
+    assert coarse_signatures([]).shape == (0, 14 * 24)
+
+
+def test_permute_bits_equals_moving_each_bit():
+    from bddoia_tools.near_dup import bit_permutations, permute_bits
+
+    rng = np.random.default_rng(5)
+    h = rng.integers(0, 2**63, 200, dtype=np.int64).astype(np.uint64) * np.uint64(2)
+    h[:2] = [np.uint64(2**64 - 1), np.uint64(1)]
+    for perm in [*bit_permutations(3, seed=9), np.arange(64)[::-1]]:
+        want = np.zeros_like(h)
+        for t, src in enumerate(perm):  # bit perm[t] of the input -> bit 63 - t of the output
+            want |= ((h >> np.uint64(src)) & np.uint64(1)) << np.uint64(63 - t)
+        assert np.array_equal(permute_bits(h, perm), want)
 
 
 def test_bounded_index_with_wide_keys_uses_sorted_lookup_and_keeps_its_guarantee():
