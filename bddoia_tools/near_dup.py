@@ -441,15 +441,25 @@ def match_histogram(b: np.ndarray, a: np.ndarray) -> np.ndarray:
     Returns:
         float32 array of ``b``'s shape.
     """
+    return _match_to(b, *_level_quantiles(a))
+
+
+def _level_quantiles(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The grey levels present in ``a`` and the mid-point of each one's cumulative share."""
+    ha = np.bincount(np.asarray(a, np.uint8).ravel(), minlength=256).astype(np.float64)
+    mid_a = (np.cumsum(ha) - ha / 2) / ha.sum()
+    present = ha > 0
+    return mid_a[present], _LEVELS[present]
+
+
+def _match_to(b: np.ndarray, mid_a: np.ndarray, levels_a: np.ndarray) -> np.ndarray:
+    """:func:`match_histogram` against a reference's :func:`_level_quantiles`."""
     import cv2
 
     b8 = np.ascontiguousarray(b, np.uint8)
-    ha = np.bincount(np.asarray(a, np.uint8).ravel(), minlength=256).astype(np.float64)
     hb = np.bincount(b8.ravel(), minlength=256).astype(np.float64)
-    mid_a = (np.cumsum(ha) - ha / 2) / ha.sum()
     mid_b = (np.cumsum(hb) - hb / 2) / hb.sum()
-    present = ha > 0
-    lut = np.interp(mid_b, mid_a[present], _LEVELS[present]).astype(np.float32)
+    lut = np.interp(mid_b, mid_a, levels_a).astype(np.float32)
     return cv2.LUT(b8, lut)  # = lut[b8], 4x faster than numpy's fancy indexing on a thumbnail
 
 
@@ -470,18 +480,24 @@ def block_scores(a: np.ndarray, b: np.ndarray, block: int, margin: int) -> np.nd
     arithmetic: several times faster on a thumbnail than the plain numpy expression, equal to
     it within float32 rounding, and exactly 0 for identical images.
     """
+    return _block_scores_z(_z_interior(a, margin), b, block, margin)
+
+
+def _z_interior(x: np.ndarray, margin: int) -> np.ndarray:
+    """z(x) of :func:`block_scores`: the interior, z-scored, as a new float32 array."""
+    h, w = x.shape
+    x = np.array(x[margin : h - margin, margin : w - margin], dtype=np.float32)  # a copy
+    m, sd = _mean_std(x)
+    x -= m
+    x *= 1.0 / sd
+    return x
+
+
+def _block_scores_z(za: np.ndarray, b: np.ndarray, block: int, margin: int) -> np.ndarray:
+    """:func:`block_scores` with ``a`` already z-scored (:func:`_z_interior`)."""
     import cv2
 
-    h, w = a.shape
-
-    def z(x: np.ndarray) -> np.ndarray:
-        x = np.array(x[margin : h - margin, margin : w - margin], dtype=np.float32)  # a copy
-        m, sd = _mean_std(x)
-        x -= m
-        x *= 1.0 / sd
-        return x
-
-    diff = cv2.absdiff(z(a), z(b))
+    diff = cv2.absdiff(za, _z_interior(b, margin))
     bh, bw = diff.shape[0] // block, diff.shape[1] // block
     if bh == 0 or bw == 0:
         return np.array([float(diff.mean())])
@@ -495,12 +511,37 @@ def block_scores(a: np.ndarray, b: np.ndarray, block: int, margin: int) -> np.nd
     return (sums / areas).ravel()
 
 
+@dataclass(frozen=True)
+class Reference:
+    """What :func:`pair_score` computes from ``a`` alone (:func:`reference`): reused for every
+    pair that has the same ``a``, so a thumbnail verified against several candidates is
+    converted, blurred, z-scored and histogrammed once. Read-only."""
+
+    fa: np.ndarray  # float32 a
+    fa_cmp: np.ndarray  # a blurred as the aligned b will be
+    za: np.ndarray  # block_scores' z-scored interior of fa_cmp
+    mid: np.ndarray  # histogram matching: a's levels present and their cumulative mid-points
+    levels: np.ndarray
+
+
+def reference(a: np.ndarray, cfg: NearDupConfig | None = None) -> Reference:
+    """``a`` prepared as the first image of :func:`pair_score`."""
+    import cv2
+
+    cfg = cfg or NearDupConfig()
+    fa = np.asarray(a, np.float32)
+    fa_cmp = cv2.GaussianBlur(fa, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else fa
+    mid, levels = _level_quantiles(a)
+    return Reference(fa, fa_cmp, _z_interior(fa_cmp, cfg.margin), mid, levels)
+
+
 def pair_score(
     a: np.ndarray,
     b: np.ndarray,
     cfg: NearDupConfig | None = None,
     stop_below: float | None = None,
     zoom: bool = True,
+    ref: Reference | None = None,
 ) -> float:
     """Largest block difference between thumbnails ``a`` and ``b`` after the best alignment.
 
@@ -509,14 +550,15 @@ def pair_score(
     ``± cfg.scale_step`` around the best of them. With ``stop_below``, the search stops at the
     first alignment scoring at most that (enough to decide; the result is then an upper bound).
     ``zoom=False`` aligns by shift only (zoom 1), unless ``stop_below`` is given and the zoom-1
-    score lies within 1.5× of it (then the full search runs).
+    score lies within 1.5× of it (then the full search runs). ``ref``: ``reference(a, cfg)``
+    when the caller has it (the same score, computed once per ``a``).
     """
     import cv2
 
     cfg = cfg or NearDupConfig()
-    fa = np.asarray(a, np.float32)
-    fb = match_histogram(b, a)
-    fa_cmp = cv2.GaussianBlur(fa, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else fa
+    ref = ref or reference(a, cfg)
+    fa = ref.fa
+    fb = _match_to(b, ref.mid, ref.levels)
     tried: dict[float, float] = {}
 
     h, w = fa.shape
@@ -541,7 +583,7 @@ def pair_score(
                 # a light blur makes the score insensitive to sub-pixel misalignment of sharp
                 # edges (lane lines); a vehicle several pixels wide still changes its blocks
                 aligned = cv2.GaussianBlur(aligned, (0, 0), cfg.blur_sigma)
-            tried[key] = float(block_scores(fa_cmp, aligned, cfg.block, cfg.margin).max())
+            tried[key] = float(_block_scores_z(ref.za, aligned, cfg.block, cfg.margin).max())
         return tried[key]
 
     if not zoom:
@@ -566,14 +608,36 @@ def pair_score(
     return min(tried.values())
 
 
-def _verify_chunk(args: tuple[list[tuple[bytes, bytes, bool]], tuple[int, int], NearDupConfig,
-                                float | None]) -> list[float]:
-    pairs, shape, cfg, stop = args
-    return [
-        pair_score(np.frombuffer(a, np.uint8).reshape(shape), np.frombuffer(b, np.uint8).reshape(shape),
-                   cfg, stop, z)
-        for a, b, z in pairs
-    ]
+def _score_pairs(thumbs: Sequence[np.ndarray], pairs: Sequence[tuple[int, int, bool]],
+                 cfg: NearDupConfig, stop_below: float | None) -> list[float]:
+    """:func:`pair_score` of each ``(i, j, zoom)``, each ``a`` prepared once for its run of
+    pairs (pairs come sorted by ``i``; only the current run's reference is kept)."""
+    out: list[float] = []
+    ref_of, ref = -1, None
+    for i, j, z in pairs:
+        if i != ref_of:
+            ref_of, ref = i, reference(thumbs[i], cfg)
+        out.append(pair_score(thumbs[i], thumbs[j], cfg, stop_below, z, ref=ref))
+    return out
+
+
+def _verify_chunk(args: tuple[list[bytes], list[tuple[int, int, bool]], tuple[int, int],
+                                NearDupConfig, float | None]) -> list[float]:
+    images, pairs, shape, cfg, stop = args
+    thumbs = [np.frombuffer(x, np.uint8).reshape(shape) for x in images]
+    return _score_pairs(thumbs, pairs, cfg, stop)
+
+
+def _chunk_task(thumbs: Sequence[np.ndarray], pairs: Sequence[tuple[int, int, bool]],
+                shape: tuple[int, ...], cfg: NearDupConfig, stop_below: float | None) -> tuple:
+    """One pool task: each distinct thumbnail of the chunk pickled once, the pairs as indices
+    into that list."""
+    local: dict[int, int] = {}
+    for i, j, _ in pairs:
+        local.setdefault(i, len(local))
+        local.setdefault(j, len(local))
+    images = [thumbs[g].tobytes() for g in local]
+    return images, [(local[i], local[j], z) for i, j, z in pairs], shape, cfg, stop_below
 
 
 def coarse_signatures(thumbs: Sequence[np.ndarray], cfg: NearDupConfig | None = None) -> np.ndarray:
@@ -659,8 +723,7 @@ def verify_pairs(
     pairs = list(zip(ii.tolist(), jj.tolist(), zs, strict=True))
     n = workers or available_cpus()
     if n <= 1 or len(pairs) < 4 * chunk:
-        return np.array([pair_score(thumbs[i], thumbs[j], cfg, stop_below, z) for i, j, z in pairs],
-                        dtype=np.float64)
+        return np.array(_score_pairs(thumbs, pairs, cfg, stop_below), dtype=np.float64)
     shape = tuple(thumbs[pairs[0][0]].shape)
     out: list[float] = []
     per_round = chunk * n * 8  # pairs in flight at once: bounds the memory of pickled thumbs
@@ -671,11 +734,8 @@ def verify_pairs(
             pool = stack.enter_context(pool_context().Pool(n))
         for r in range(0, len(pairs), per_round):
             part = pairs[r : r + per_round]
-            tasks = [
-                ([(thumbs[i].tobytes(), thumbs[j].tobytes(), z) for i, j, z in part[k : k + chunk]],
-                 shape, cfg, stop_below)
-                for k in range(0, len(part), chunk)
-            ]
+            tasks = [_chunk_task(thumbs, part[k : k + chunk], shape, cfg, stop_below)
+                     for k in range(0, len(part), chunk)]
             out += [x for res in pool.map(_verify_chunk, tasks) for x in res]
     return np.array(out, dtype=np.float64)
 

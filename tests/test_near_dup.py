@@ -225,6 +225,27 @@ def test_verify_pairs_pool_equals_serial():
     assert len(serial) == len(ii) and np.array_equal(serial, pooled)
 
 
+def test_verify_pairs_reuse_of_the_first_image_changes_no_score():
+    # the first image of each run of pairs is prepared once (near_dup.reference); runs broken
+    # and resumed, near duplicates and strangers, both pool and serial, must score exactly as
+    # pair_score alone does
+    from bddoia_tools.near_dup import NearDupConfig, verify_pairs
+
+    base = [_thumb(s) for s in range(6)]
+    thumbs = base + [np.roll(t, 1, axis=1) for t in base] + [np.clip(t * 1.2, 0, 255).astype(np.uint8)
+                                                               for t in base]
+    rng = np.random.default_rng(3)
+    ii = rng.integers(0, 6, 300)
+    jj = rng.integers(6, 18, 300)
+    zoom = rng.random(300) < 0.5
+    cfg = NearDupConfig()
+    for stop in (None, cfg.block_threshold):
+        want = [pair_score(thumbs[i], thumbs[j], cfg, stop, z) for i, j, z in zip(ii, jj, zoom, strict=True)]
+        for workers in (1, 2):
+            got = verify_pairs(thumbs, ii, jj, cfg, workers=workers, stop_below=stop, chunk=16, zoom=zoom)
+            assert got.tolist() == want
+
+
 def test_cap_per_image_keeps_each_images_closest_pairs():
     from bddoia_tools.near_dup import cap_per_image
 
