@@ -517,9 +517,8 @@ class Reference:
     pair that has the same ``a``, so a thumbnail verified against several candidates is
     converted, blurred, z-scored and histogrammed once. Read-only."""
 
-    fa: np.ndarray  # float32 a
-    fa_cmp: np.ndarray  # a blurred as the aligned b will be
-    za: np.ndarray  # block_scores' z-scored interior of fa_cmp
+    fa: np.ndarray  # float32 a (phase correlation)
+    za: np.ndarray  # a blurred as the aligned b will be, its interior z-scored (block scores)
     mid: np.ndarray  # histogram matching: a's levels present and their cumulative mid-points
     levels: np.ndarray
 
@@ -532,7 +531,7 @@ def reference(a: np.ndarray, cfg: NearDupConfig | None = None) -> Reference:
     fa = np.asarray(a, np.float32)
     fa_cmp = cv2.GaussianBlur(fa, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else fa
     mid, levels = _level_quantiles(a)
-    return Reference(fa, fa_cmp, _z_interior(fa_cmp, cfg.margin), mid, levels)
+    return Reference(fa, _z_interior(fa_cmp, cfg.margin), mid, levels)
 
 
 def pair_score(
@@ -556,7 +555,8 @@ def pair_score(
     import cv2
 
     cfg = cfg or NearDupConfig()
-    ref = ref or reference(a, cfg)
+    if ref is None:
+        ref = reference(a, cfg)
     fa = ref.fa
     fb = _match_to(b, ref.mid, ref.levels)
     tried: dict[float, float] = {}
@@ -611,7 +611,8 @@ def pair_score(
 def _score_pairs(thumbs: Sequence[np.ndarray], pairs: Sequence[tuple[int, int, bool]],
                  cfg: NearDupConfig, stop_below: float | None) -> list[float]:
     """:func:`pair_score` of each ``(i, j, zoom)``, each ``a`` prepared once for its run of
-    pairs (pairs come sorted by ``i``; only the current run's reference is kept)."""
+    consecutive pairs (candidates sorted by ``i`` make long runs; only the current run's
+    reference is kept)."""
     out: list[float] = []
     ref_of, ref = -1, None
     for i, j, z in pairs:
