@@ -34,6 +34,7 @@ Thresholds (:class:`NearDupConfig`) were chosen on ``bddoia synth`` data; see do
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
@@ -673,8 +674,6 @@ def coarse_distances(sig: np.ndarray, ii: np.ndarray, jj: np.ndarray, batch: int
     slows the threads down but never makes them wait on each other); the result does not
     depend on it.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     from bddoia_tools.parallel import available_cpus
 
     n = sig.shape[1]
@@ -687,14 +686,27 @@ def coarse_distances(sig: np.ndarray, ii: np.ndarray, jj: np.ndarray, batch: int
         np.abs(d, out=d)
         out[k : k + batch] = d.sum(axis=1, dtype=np.int64 if n * n >= 2**31 else np.int32) / float(n * n)
 
-    starts = range(0, len(ii), batch)
-    n_threads = min(workers or available_cpus(), len(starts))
+    starts = iter(range(0, len(ii), batch))  # shared: each thread takes the next batch
+    n_threads = min(workers or available_cpus(), -(-len(ii) // batch))
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            for k in starts:
+                one(k)
+        except BaseException as e:  # re-raised in the caller
+            errors.append(e)
+
     if n_threads <= 1:
-        for k in starts:
-            one(k)
+        run()
     else:
-        with ThreadPoolExecutor(n_threads) as ex:
-            list(ex.map(one, starts))
+        threads = [threading.Thread(target=run, daemon=True) for _ in range(n_threads)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    if errors:
+        raise errors[0]
     return out
 
 
