@@ -135,14 +135,17 @@ def rank_in_runs(keys: np.ndarray) -> np.ndarray:
     return np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
 
 
+def _read_positions(start: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """The positions ``start[i] .. start[i] + cnt[i] - 1`` of every read ``i``, concatenated
+    without a Python loop."""
+    return np.repeat(start - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()), dtype=np.int64)
+
+
 def _bucket_pairs(queries: np.ndarray, start: np.ndarray, cnt: np.ndarray,
                   order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every (query, entry) of bucket reads: query ``q[i]`` reads ``order[start[i] :
-    start[i] + cnt[i]]``; flattened without a Python loop."""
-    tot = int(cnt.sum())
-    qi = np.repeat(queries, cnt)
-    first = np.repeat(start - (np.cumsum(cnt) - cnt), cnt)
-    return qi, order[first + np.arange(tot, dtype=np.int64)]
+    start[i] + cnt[i]]``."""
+    return np.repeat(queries, cnt), order[_read_positions(start, cnt)]
 
 
 def _masks(bits: int, k: int) -> np.ndarray:
@@ -374,11 +377,9 @@ def bounded_candidate_pairs(
                 s0, c0, k0 = start[over], cnt[over], cap[over]
                 start[over] = np.clip(at - k0 // 2, s0, s0 + c0 - k0)
                 cnt[over] = k0
-            tot = int(cnt.sum())
-            if not tot:
+            if not cnt.any():
                 continue
-            # positions read in the table's sorted order, and their Hamming distance
-            flat = np.repeat(start - (np.cumsum(cnt) - cnt), cnt) + np.arange(tot, dtype=np.int64)
+            flat = _read_positions(start, cnt)  # positions read in the table's sorted order
             dist = np.bitwise_count(np.repeat(hq, cnt) ^ hs[flat])
             keep = np.flatnonzero(dist <= radius)
             # (query, distance, partner) packed so one sort ranks each query's partners; a
