@@ -530,7 +530,7 @@ def run_query(audit: str | Path, sql: str,
         if fired.is_set():
             raise ManifestError(f"query interrupted after {timeout:g} s; narrow it (WHERE, "
                                 "LIMIT) or raise --timeout") from exc
-        hint = ""
+        hint = _name_hint(con, exc)
         if "No files found" in msg or ("does not exist" in msg.lower() and "file" in msg.lower()):
             hint = "; the audit folder may have moved: `bddoia audit --rebuild-db --out AUDIT`"
         elif "memory" in msg.lower():
@@ -540,6 +540,21 @@ def run_query(audit: str | Path, sql: str,
         if timer is not None:
             timer.cancel()
         con.close()
+
+
+def _name_hint(con, exc: Exception) -> str:
+    """For a query naming an unknown table: the tables and views there are; for an unknown
+    column: DuckDB's own candidates (its message's second line, which the first line drops)."""
+    msg = str(exc).strip()
+    first = _first_line(exc)
+    if first.startswith("Catalog Error") and "does not exist" in first:
+        rows = con.execute("SELECT table_name FROM information_schema.tables "
+                           "WHERE table_schema = 'main' ORDER BY table_name").fetchall()
+        return f"; tables and views: {', '.join(r[0] for r in rows)}"
+    lines = msg.splitlines()
+    if first.startswith("Binder Error") and len(lines) > 1 and lines[1].startswith("Candidate"):
+        return f"; {lines[1].strip()}"
+    return ""
 
 
 def canned_queries() -> dict[str, Path]:

@@ -118,6 +118,11 @@ def test_cli_canned_name_list_and_errors(audit_dir, tmp_path):
     assert r.exit_code == 1 and "audit database not found" in r.output
     r = CliRunner().invoke(cli, ["query", str(audit_dir), "SELECT nope FROM labels"])
     assert r.exit_code == 1 and r.output.startswith("Error: query failed: Binder Error")
+    assert "Candidate bindings" in r.output  # DuckDB's second line, which names real columns
+    r = CliRunner().invoke(cli, ["query", str(audit_dir), "SELECT * FROM reweightin"])
+    assert r.exit_code == 1 and r.output.startswith("Error: query failed: Catalog Error")
+    tables = r.output.split("tables and views: ", 1)[1].strip().split(", ")
+    assert {"reweighting", "label_scores", "manifest"} <= set(tables)
 
 
 def test_rebuild_db_after_move(audit_dir, tmp_path):
