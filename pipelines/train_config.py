@@ -4,9 +4,10 @@
 from __future__ import annotations
 
 import json
+import types
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 import pandas as pd
 
@@ -127,6 +128,12 @@ class TrainConfig:
             if d.get(k) is not None:
                 d[k] = _pair(d[k], k, source)
         if isinstance(d.get("action_pos_weight"), list):
+            d["action_pos_weight"] = tuple(d["action_pos_weight"])
+        hints = get_type_hints(cls)
+        for k, v in d.items():
+            if not _conforms(v, hints[k]):
+                raise ConfigError(f"{source}: {k}={_short(v)} must be {_describe(hints[k])}")
+        if d.get("action_pos_weight") is not None:
             d["action_pos_weight"] = tuple(float(v) for v in d["action_pos_weight"])
         try:
             return cls(**d)
@@ -219,6 +226,51 @@ def read_phase2_table(path: str | Path, what: str) -> pd.DataFrame:
             raise ConfigError(f"{p}: no Parquet files in this {what} folder")
         return pd.concat([read_table(f, what) for f in parts], ignore_index=True)
     return read_table(p, what)
+
+
+def _conforms(v: Any, tp: Any) -> bool:
+    """Whether a config value ``v`` (as JSON gives it) fits the field type ``tp``: an int is a
+    float too, a bool is neither."""
+    origin = get_origin(tp)
+    if origin in (Union, types.UnionType):
+        return any(_conforms(v, a) for a in get_args(tp))
+    if tp is type(None):
+        return v is None
+    if tp is bool:
+        return isinstance(v, bool)
+    if tp is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    if tp is float:
+        return isinstance(v, int | float) and not isinstance(v, bool)
+    if tp is str:
+        return isinstance(v, str)
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(v, tuple | list):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_conforms(x, args[0]) for x in v)
+        return len(v) == len(args) and all(_conforms(x, a) for x, a in zip(v, args, strict=True))
+    return True
+
+
+def _describe(tp: Any) -> str:
+    """``str | None`` -> "a string or null", for a config error."""
+    if get_origin(tp) in (Union, types.UnionType):
+        return " or ".join(_describe(a) for a in get_args(tp))
+    if get_origin(tp) is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0]).split(' ', 1)[1]}s"
+        return f"a list of {len(args)} {_describe(args[0]).split(' ', 1)[1]}s"
+    return {type(None): "null", bool: "true or false", int: "an integer", float: "a number",
+            str: "a string"}.get(tp, str(tp))
+
+
+def _short(v: Any) -> str:
+    v = list(v) if isinstance(v, tuple) else v
+    r = json.dumps(v) if isinstance(v, str | int | float | bool | list | type(None)) else repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 def tuple_or(v):

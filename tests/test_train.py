@@ -530,3 +530,23 @@ def test_action_pos_weight_and_kl_scale_options():
     with pytest.raises(CheckpointError, match="action_pos_weight"):
         _check_resume(old, TrainConfig("s", "o", action_pos_weight=(1.0, 1.0, 4.0, 4.0)),
                       Path("last.pt"))
+
+
+@pytest.mark.parametrize(("entry", "message"), [
+    ({"lr": "fast"}, 'lr="fast" must be a number or null'),
+    ({"epochs": 2.5}, "epochs=2.5 must be an integer"),
+    ({"augment": "yes"}, 'augment="yes" must be true or false'),
+    ({"seed": True}, "seed=true must be an integer"),
+    ({"reweight": 3}, "reweight=3 must be a string or null"),
+    ({"action_pos_weight": [1, "a", 2, 2]}, 'action_pos_weight=\\[1, "a", 2, 2\\] must be a list'),
+])
+def test_config_values_of_the_wrong_type_are_config_errors(entry, message):
+    """A hand-written --config with a value of the wrong type names the key and the type
+    instead of failing later with a TypeError traceback."""
+    from pipelines.train import TrainConfig
+
+    with pytest.raises(ConfigError, match="c.json: " + message):
+        TrainConfig.from_mapping({"splits_dir": "s", "out": "o", **entry}, "c.json")
+    ok = TrainConfig.from_mapping({"splits_dir": "s", "out": "o", "lr": 1, "dropout": 0,
+                                   "action_pos_weight": [1, 1, 2.5, 2]}, "c.json")
+    assert ok.lr == 1 and ok.action_pos_weight == (1.0, 1.0, 2.5, 2.0)
