@@ -300,15 +300,39 @@ def base_entries(data: SplitData, weights: np.ndarray | None = None) -> list[Ent
 
 
 def reweight_vector(data: SplitData, table: pd.DataFrame, source: str) -> np.ndarray:
-    """Per-row weights of ``data`` from a reweighting table (rows not listed keep 1.0)."""
+    """Per-row weights of ``data`` from a reweighting table (rows not listed keep 1.0).
+
+    Raises:
+        ManifestError: a weight that is not a finite number >= 0, an image listed twice, or a
+            row naming a file that is not in this split (a table from other splits would
+            otherwise change nothing, silently).
+    """
     missing = [c for c in ("split", "file_name", "weight") if c not in table.columns]
     if missing:
         raise ManifestError(f"{source}: reweighting table lacks columns {missing}")
     sub = table[table["split"].astype(str) == data.split]
-    m = dict(zip(sub["file_name"].astype(str), sub["weight"].astype(float), strict=True))
-    w = np.array([m.get(fn, 1.0) for fn in data.file_names], np.float32)
-    if not np.isfinite(w).all() or (w < 0).any():
-        raise ManifestError(f"{source}: weights must be finite and >= 0")
+    names = sub["file_name"].astype(str)
+    weight = pd.to_numeric(sub["weight"], errors="coerce").astype(float)
+    bad = ~np.isfinite(weight.to_numpy()) | (weight.to_numpy() < 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ManifestError(f"{source}: {names.iloc[i]}: weight {sub['weight'].iloc[i]!r} is not "
+                            f"a finite number >= 0 ({int(bad.sum())} such rows); weights must be "
+                            "finite and >= 0")
+    dup = names.duplicated()
+    if dup.any():
+        first = names[dup].iloc[0]
+        raise ManifestError(f"{source}: {first} is listed {int((names == first).sum())} times in "
+                            f"the {data.split} split ({int(dup.sum())} repeated rows); give each "
+                            "image one weight")
+    index = {fn: i for i, fn in enumerate(data.file_names)}
+    unknown = [fn for fn in names if fn not in index]
+    if unknown:
+        raise ManifestError(f"{source}: {unknown[0]} is not in the {data.split} split "
+                            f"({len(unknown)} of {len(names)} rows); the table is from other "
+                            "splits: re-run `bddoia audit` on these splits")
+    w = np.ones(len(data), np.float32)
+    w[[index[fn] for fn in names]] = weight.to_numpy(np.float32)
     return w
 
 

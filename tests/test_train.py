@@ -431,6 +431,15 @@ def test_reweight_vector_and_augmentation_entries(toy):
     bad = ag.assign(file_name="nope.png")
     with pytest.raises(ManifestError, match=r"nope\.png is not in the train split"):
         augmentation_entries(d, bad, "ag")
+    # a reweighting table must name this split's images, once each, with numbers >= 0
+    other = t.assign(file_name=["nope.png", d.file_names[5], "x"])
+    with pytest.raises(ManifestError, match=r"rw: nope\.png is not in the train split \(1 of 2"):
+        reweight_vector(d, other, "rw")
+    with pytest.raises(ManifestError, match=r"is listed 2 times in the train split"):
+        reweight_vector(d, t.assign(file_name=d.file_names[3]), "rw")
+    for weight in ("heavy", float("nan"), -1.0, float("inf")):
+        with pytest.raises(ManifestError, match=r"is not a finite number >= 0 \(1 such rows\)"):
+            reweight_vector(d, t.assign(weight=[weight, 0.25, 9.0]), "rw")
 
 
 def test_early_stop_auto_follows_the_head():
