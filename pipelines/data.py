@@ -165,6 +165,27 @@ def apply_transform(img_bgr: np.ndarray, transform: str, params: dict) -> np.nda
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
+#: The parameters each transform of :func:`apply_transform` reads; ``noise``'s ``seed`` is
+#: optional (0).
+TRANSFORM_PARAMS = {"hflip": (), "brightness": ("delta",), "contrast": ("factor",),
+                    "colour": ("factor",), "noise": ("sigma",)}
+
+
+def _params_problem(transform: str, params) -> str | None:
+    """Why ``params`` cannot drive ``transform`` (a missing or non-numeric parameter), else None;
+    checked when a table is read, so a bad row fails before training starts."""
+    if not isinstance(params, dict):
+        return f"params must be a JSON object, got {params!r}"
+    for key in TRANSFORM_PARAMS.get(transform, ()):
+        v = params.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+            return f"needs a finite number {key!r} in params, got {json.dumps(params)}"
+    seed = params.get("seed", 0)
+    if transform == "noise" and (isinstance(seed, bool) or not isinstance(seed, int)):
+        return f"seed must be an integer, got {json.dumps(params)}"
+    return None
+
+
 def flip_labels(y: np.ndarray, label_map: LabelMap = DEFAULT_LABEL_MAP) -> np.ndarray:
     """Left<->right remap of a (25,) or (N, 25) label array for a horizontally flipped image."""
     perm = np.asarray(label_map.flip_permutation())
@@ -354,6 +375,11 @@ def augmentation_entries(data: SplitData, table: pd.DataFrame, source: str,
             params = json.loads(r.params) if isinstance(r.params, str) else dict(r.params or {})
         except json.JSONDecodeError as exc:
             raise ManifestError(f"{source}: {r.file_name}: params is not JSON ({exc})") from exc
+        except (TypeError, ValueError):
+            params = r.params
+        problem = _params_problem(str(r.transform), params)
+        if problem:
+            raise ManifestError(f"{source}: {r.file_name}: {r.transform} {problem}")
         w = 1.0 if weights is None else float(weights[i])
         out.append(Entry(i, str(r.transform), json.dumps(params, sort_keys=True), w))
     return out

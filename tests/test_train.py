@@ -431,6 +431,16 @@ def test_reweight_vector_and_augmentation_entries(toy):
     bad = ag.assign(file_name="nope.png")
     with pytest.raises(ManifestError, match=r"nope\.png is not in the train split"):
         augmentation_entries(d, bad, "ag")
+    for params, why in (('{"delta": "big"}', "needs a finite number 'delta'"),
+                        ("{}", "needs a finite number 'delta'"), ("[0.1]", "params must be a JSON object"),
+                        ('{"delta": NaN}', "needs a finite number 'delta'")):
+        with pytest.raises(ManifestError, match=f"ag: {d.file_names[4]}: brightness {why}"):
+            augmentation_entries(d, ag.assign(transform="brightness", params=params), "ag")
+    with pytest.raises(ManifestError, match="noise seed must be an integer"):
+        augmentation_entries(d, ag.assign(transform="noise", params='{"sigma": 0.1, "seed": 1.5}'),
+                             "ag")
+    (e,) = augmentation_entries(d, ag.assign(transform="noise", params='{"sigma": 0.1}'), "ag")
+    assert e.transform == "noise"
     # a reweighting table must name this split's images, once each, with numbers >= 0
     other = t.assign(file_name=["nope.png", d.file_names[5], "x"])
     with pytest.raises(ManifestError, match=r"rw: nope\.png is not in the train split \(1 of 2"):
