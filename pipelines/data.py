@@ -235,9 +235,43 @@ def grid_boxes(image_size: tuple[int, int], n: int) -> np.ndarray:
 
 
 def read_boxes_table(path: str | Path) -> pd.DataFrame:
-    """A boxes Parquet (docs/CONTRACTS.md), checked for its columns."""
+    """A boxes Parquet (docs/CONTRACTS.md), checked for its columns and coordinates.
+
+    Raises:
+        ManifestError: a coordinate that is not a finite number, a box whose ``x2 < x1`` or
+            ``y2 < y1``, or a score that is not a number (a missing score is allowed); the
+            first such row is named. These would otherwise reach the model as NaN features.
+    """
     df = read_table(path, "boxes table", BOX_COLUMNS)
+    xy = df[["x1", "y1", "x2", "y2"]].apply(pd.to_numeric, errors="coerce").to_numpy(np.float64)
+    bad = ~np.isfinite(xy).all(axis=1)
+    why = "a coordinate that is not a finite number"
+    if not bad.any():
+        bad = (xy[:, 2] < xy[:, 0]) | (xy[:, 3] < xy[:, 1])
+        why = "x2 < x1 or y2 < y1"
+    score = pd.to_numeric(df["score"], errors="coerce")
+    if not bad.any():
+        bad = (score.isna() & df["score"].notna()).to_numpy()
+        why = "a score that is not a number"
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        row = df.iloc[i]
+        values = " ".join(f"{k}={_cell(row[k])}" for k in ("x1", "y1", "x2", "y2", "score"))
+        raise ManifestError(
+            f"{path}: row {i + 1} ({row['split']}/{row['file_name']}: {values}) has {why} "
+            f"({int(bad.sum())} such rows); fix or drop these boxes (pixels of the image's own "
+            "size, x1 <= x2, y1 <= y2)")
+    df = df.copy()
+    df[["x1", "y1", "x2", "y2"]] = xy.astype(np.float32)
+    df["score"] = score.astype(np.float32)
     return df
+
+
+def _cell(v) -> str:
+    """A table cell for an error message: numbers as ``%g`` (NaN as ``nan``), others repr'd."""
+    if isinstance(v, int | float | np.number) and not isinstance(v, bool):
+        return f"{float(v):g}"
+    return repr(v)
 
 
 def proposals_from_table(data: SplitData, boxes: pd.DataFrame, image_size: tuple[int, int],

@@ -394,6 +394,27 @@ def test_proposals_scaled_and_padded(toy):
     assert (pr.boxes[0, n:] == 0).all()
 
 
+def test_boxes_table_with_bad_coordinates_is_an_error(toy, tmp_path):
+    """NaN or inverted boxes would reach the model as NaN or empty features: the row is named."""
+    from bddoia_tools.errors import ManifestError
+    from pipelines.data import read_boxes_table
+
+    bx = pd.read_parquet(toy.parent / "boxes.parquet")
+    cases = (("x1", np.nan, "x1=nan .* a coordinate that is not a finite number \\(1 such"),
+             ("y2", -1.0, "has x2 < x1 or y2 < y1"),
+             ("score", "high", "score='high'\\) has a score that is not a number"))
+    for col, value, message in cases:
+        bad = bx.astype({col: type(value)}).copy()  # a text column holds the text value
+        bad.loc[2, col] = value
+        bad.to_parquet(tmp_path / "b.parquet")
+        with pytest.raises(ManifestError, match=f"b.parquet: row 3 \\({bad.split[2]}/.*{message}"):
+            read_boxes_table(tmp_path / "b.parquet")
+    ok = bx.assign(score=np.nan, x1=bx.x1.astype(str))  # missing scores; numbers written as text
+    ok.to_parquet(tmp_path / "ok.parquet")
+    back = read_boxes_table(tmp_path / "ok.parquet")
+    np.testing.assert_array_equal(back.x1.to_numpy(), bx.x1.to_numpy(np.float32))
+
+
 def test_proposals_order_ties_cut_and_repeated_names(toy):
     """Best score first, ties in table order, NaN last, cut at max_proposals; an image listed
     twice gets its boxes twice; an unknown size is read from the image (96x64 here)."""
