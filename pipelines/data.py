@@ -100,14 +100,16 @@ def load_split(splits_dir: str | Path, split: str, rows: pd.DataFrame | None = N
 
 
 # ----------------------------------------------------------------------------- images
-def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image as BGR uint8, or raise :class:`ManifestError` naming the file."""
+def read_image(path: str | Path,
+               fix: str = "re-run `bddoia clean` and `bddoia splits`") -> np.ndarray:
+    """Decode an image as BGR uint8, or raise :class:`ManifestError` naming the file and
+    ``fix`` (by default the fix for an image of a split, which ``clean`` has checked)."""
     p = Path(path)
     data = np.fromfile(p, dtype=np.uint8) if p.is_file() else None
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
     if img is None:
-        why = "missing" if data is None else "not a decodable image"
-        raise ManifestError(f"{p}: image {why}; re-run `bddoia clean` and `bddoia splits`")
+        why = "image missing" if data is None else "not a decodable image"
+        raise ManifestError(f"{p}: {why}; {fix}")
     return img
 
 

@@ -351,7 +351,7 @@ def run_explain(checkpoint: str | Path, images: Sequence[str | Path], out_dir: s
         raise ConfigError("two IMAGEs share a file stem; their figures would overwrite each other")
     check_out(out, command=COMMAND, inputs=[checkpoint, *paths], force=force)
     claim_files(out, COMMAND, targets, force=force)
-    imgs = [read_image(p) for p in paths]
+    imgs = [read_image(p, fix="give the path of a JPEG or PNG file") for p in paths]
     model, cfg = load_model(checkpoint, device, label_map=label_map)  # refuses another map
     lm = label_map or cfg["label_map"]
     truth = _truth_lookup(Path(splits_dir) if splits_dir else None)

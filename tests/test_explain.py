@@ -179,7 +179,7 @@ def test_explain_errors(tiny_run, tmp_path):
     assert r.exit_code == 1 and "checkpoint not found" in r.output
     r = CliRunner().invoke(cli, ["explain", "--checkpoint", str(tiny_run["ckpt"]),
                                  str(tmp_path / "nope.jpg"), "--out", str(tmp_path / "o")])
-    assert r.exit_code == 1 and "nope.jpg: image missing" in r.output
+    assert r.exit_code == 1 and "nope.jpg: image missing; give the path of a JPEG" in r.output
     other = tmp_path / "other.jpg"
     cv2.imwrite(str(other), np.zeros((40, 40, 3), np.uint8))
     r = CliRunner().invoke(cli, ["explain", "--checkpoint", str(tiny_run["ckpt"]), str(other),

@@ -121,7 +121,7 @@ def test_a_bad_image_is_an_error_naming_the_file(toy, tmp_path):
 
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not an image")
-    with pytest.raises(ManifestError, match=r"bad\.png: image not a decodable image"):
+    with pytest.raises(ManifestError, match=r"bad\.png: not a decodable image"):
         ImageCache(tmp_path / "c", SIZE).fill([bad], ["0" * 64])
 
 
