@@ -39,7 +39,7 @@ from bddoia_tools.imaging import DEFAULT_MAX_BYTES, DEFAULT_MAX_PIXELS, ImagePro
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
 from bddoia_tools.near_dup import NearDupConfig, find_candidates, shortlist, verify_pairs
 from bddoia_tools.oia_format import Dataset, Record, read_dataset, unsafe_path_reason
-from bddoia_tools.outputs import begin_outputs, commit_outputs
+from bddoia_tools.outputs import begin_outputs, check_out, commit_outputs
 from bddoia_tools.probe_cache import CACHE_DIR, CACHE_FILE, ProbeCache, save
 from bddoia_tools.rules import RuleConfig, describe_violation, label_counts, learn_rules, violations
 from bddoia_tools.schema import (
@@ -430,6 +430,11 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
         write_parquet,
     )
 
+    # --out may not be (or hold) the dataset, and a folder of files bddoia did not write needs
+    # --force (they are left alone), as for every command (bddoia_tools/outputs.py)
+    check_out(out, command=MARKER, inputs=[cfg.root, ds.layout.images_dir,
+                                            ds.layout.annotations_dir, cfg.label_map],
+              force=force)
     for t in targets:
         ensure_writable(t, force)
     if cache_path is not None and cfg.cache_dir is not None:  # (the default lives in OUT)

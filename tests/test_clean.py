@@ -323,6 +323,23 @@ def test_refuses_to_overwrite(fixture_run):
         clean(CleanConfig(root=root, expected_size=SIZE, rules=RULES, workers=1), out)
 
 
+def test_out_may_not_be_the_dataset_or_hold_foreign_files(fixture_run, tmp_path):
+    """clean never writes into the dataset's own folders, and writes beside files it did not
+    write only with --force, leaving them alone (the rule of bddoia_tools/outputs.py)."""
+    root, _out, _ = fixture_run
+    cfg = CleanConfig(root=root, expected_size=SIZE, rules=RULES, workers=1)
+    for out in (root, root / "data"):
+        with pytest.raises(OutputExistsError, match="is an input of `bddoia clean`"):
+            clean(cfg, out, force=True, show_progress=False)
+    assert not (root / MANIFEST_FILE).exists()
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(OutputExistsError, match=r"did not write \(notes\.txt\)"):
+        clean(cfg, tmp_path, show_progress=False)
+    clean(cfg, tmp_path, force=True, show_progress=False)
+    clean(cfg, tmp_path, force=True, show_progress=False)  # its own outputs are not foreign
+    assert (tmp_path / "notes.txt").read_text() == "mine" and (tmp_path / MANIFEST_FILE).is_file()
+
+
 def test_expected_size_any(fixture_run, tmp_path):
     root, _out, _ = fixture_run
     res = clean(CleanConfig(root=root, expected_size=None, rules=RULES, workers=1), tmp_path,
