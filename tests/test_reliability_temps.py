@@ -103,6 +103,11 @@ def test_clean_and_splits_rerun_sweep_their_folders(tmp_path):
     for p in planted + kept:
         p.write_bytes(b"x")
     res = CliRunner().invoke(cli, ["clean", str(root), "--out", str(out), "--workers", "1"])
+    assert res.exit_code == 1 and "did not write (my_notes.txt, splits)" in res.output
+    assert all(p.exists() for p in planted + kept)  # a refused run touches nothing
+    # with --force clean writes beside the user's files (kept below) and sweeps dead temps
+    res = CliRunner().invoke(cli, ["clean", str(root), "--out", str(out), "--workers", "1",
+                                   "--force"])
     assert res.exit_code == 0, res.output
     assert not planted[0].exists() and planted[1].exists()  # clean sweeps OUT only
     res = CliRunner().invoke(cli, ["splits", str(out)])
