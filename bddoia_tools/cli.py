@@ -148,8 +148,21 @@ def cache_dir_option(f):
     )(f)
 
 
+def check_device_option(ctx: click.Context, param: click.Parameter, value: str | None):
+    """``--device``: a device torch can use here (torch is imported only for other than cpu)."""
+    if value is None or value == "cpu":
+        return value
+    from model.devices import check_device
+
+    try:
+        return check_device(value)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc), ctx=ctx, param=param) from exc
+
+
 def device_option(f):
     return click.option("--device", default="cpu", show_default=True,
+                        callback=check_device_option,
                         help="torch device, e.g. cuda or cuda:0.")(f)
 
 

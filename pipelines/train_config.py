@@ -206,6 +206,13 @@ class TrainConfig:
                               "with --phase 2 and the edl head")
         if self.lr <= 0 or self.weight_decay < 0:
             raise ConfigError("lr must be > 0 and weight_decay >= 0")
+        if self.device != "cpu":  # e.g. from a --config file; the CLI option is checked too
+            from model.devices import check_device
+
+            try:
+                check_device(self.device)
+            except ConfigError as exc:
+                raise ConfigError(f"device {exc}") from None
 
     def to_dict(self) -> dict:
         d = asdict(self)

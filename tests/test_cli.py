@@ -57,3 +57,38 @@ def test_train_logit_bce_flag_reaches_the_config(tmp_path):
     assert ("Error: logit_bce needs a finite log evidence: ReLU evidence is 0 on a half-line; "
             "use --evidence softplus or exp, or logit_bce 0") in r.output
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["train", "features", "evaluate", "audit", "explain"])
+def test_a_device_torch_cannot_use_here_is_a_usage_error(command, tmp_path):
+    """``--device banana`` or CUDA on a machine without it fail at the option (exit 2, what to
+    use instead), not as a RuntimeError traceback after the data are loaded."""
+    import torch
+
+    ckpt = tmp_path / "best.pt"
+    args = {"train": [str(tmp_path), "--out", str(tmp_path / "run")],
+            "features": ["--checkpoint", str(ckpt), str(tmp_path)],
+            "evaluate": ["--checkpoint", str(ckpt), str(tmp_path)],
+            "audit": ["--checkpoint", str(ckpt), str(tmp_path), "--out", str(tmp_path / "a")],
+            "explain": ["--checkpoint", str(ckpt), "x.jpg", "--out", str(tmp_path / "e")]}
+    for device, message in (("banana", "'banana' is not a torch device; use cpu, cuda or"),
+                            ("meta", "'meta': bddoia runs on cpu, cuda, mps")):
+        r = CliRunner().invoke(cli, [command, *args[command], "--device", device])
+        assert r.exit_code == 2 and message in r.output, r.output
+    if not torch.cuda.is_available():
+        r = CliRunner().invoke(cli, [command, *args[command], "--device", "cuda"])
+        assert r.exit_code == 2 and "no CUDA device on this machine" in r.output, r.output
+        assert not (tmp_path / "run").exists() and not (tmp_path / "a").exists()
+
+
+def test_a_config_file_device_is_checked_too(tmp_path):
+    import torch
+
+    from bddoia_tools.errors import ConfigError
+    from pipelines.train import TrainConfig
+
+    with pytest.raises(ConfigError, match="device 'banana' is not a torch device"):
+        TrainConfig("s", "o", device="banana").resolved()
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="device 'cuda:0': torch finds no CUDA device"):
+            TrainConfig("s", "o", device="cuda:0").resolved()

@@ -6,7 +6,14 @@ from pathlib import Path
 
 import click
 
-from bddoia_tools.cli import echo_err, force_option, label_map_option, seed_option, wxh_callback
+from bddoia_tools.cli import (
+    check_device_option,
+    echo_err,
+    force_option,
+    label_map_option,
+    seed_option,
+    wxh_callback,
+)
 from bddoia_tools.progress import result
 from model.heads import list_heads
 from model.options import EDL_LOSSES, EVIDENCE_FUNCTIONS, REDUCTIONS
@@ -104,7 +111,8 @@ def _four_floats(v: str | None) -> tuple[float, ...] | None:
               help="Feature cache (default SPLITS_DIR/../feature_cache).")
 @click.option("--no-cache", is_flag=True, default=False,
               help="Never read the feature cache or the decoded-image cache.")
-@click.option("--device", default=None, help="cpu (default) or cuda.")
+@click.option("--device", default=None, callback=check_device_option,
+              help="cpu (default) or cuda.")
 @click.option("--threads", type=click.IntRange(min=0), default=None,
               help="Image-decoding threads (0 = the CPUs free for this run; default).")
 @click.option("--torch-threads", type=click.IntRange(min=0), default=None,
