@@ -298,6 +298,8 @@ def label_matrix(actions: Iterable[Any], reasons: Iterable[Any],
     """
     acts, reas = list(actions), list(reasons)
     n = len(acts)
+    if not n and not reas:  # an empty split (e.g. a resplit with a tiny ratio)
+        return np.zeros((0, N_LABELS), np.int8)
     try:
         a = np.array([list(v) for v in acts], dtype=np.int8).reshape(n, -1)
         r = np.array([list(v) for v in reas], dtype=np.int8).reshape(len(reas), -1)

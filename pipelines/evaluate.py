@@ -159,6 +159,11 @@ def evaluate_populations(checkpoint: str | Path, splits_dir: str | Path, split: 
                                            split)
         pred = predict_loaded(model, cfg, splits_dir, split, cache_dir=cache_dir,
                               batch_size=batch_size, device=device, rows=rows)
+        if not len(pred.file_name):
+            raise ManifestError(f"{Path(splits_dir) / f'{split}.parquet'}: the {split} split has "
+                                f"no {'records' if pop == 'cleaned' else pop + ' records'}; "
+                                "evaluate another split (--split), or re-split with a larger "
+                                f"{split} ratio")
         out.append(Evaluation(run, split, str(checkpoint), metrics_row(pred, cfg["label_map"]),
                               pred, pop, notes))
     return out

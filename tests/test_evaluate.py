@@ -176,3 +176,29 @@ def test_population_paper_next_to_cleaned(runs):
                                        str(splits), "--population", "paper", "--out",
                                        str(out), "--force", "--manifest", str(out / "no.parquet")])
     assert missing.exit_code == 1 and "manifest not found" in missing.output
+
+
+def test_an_empty_split_is_an_error_naming_it(runs, tmp_path):
+    """A resplit with a tiny ratio can leave a split empty: evaluate and audit say which split and
+    what to do (they failed with "actions/reasons are not equal-length 0/1 lists" or a
+    traceback from the metrics)."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    splits, edl, _ = runs
+    copy = tmp_path / "splits"
+    shutil.copytree(splits, copy)
+    t = pq.read_table(copy / "test.parquet")
+    pq.write_table(t.slice(0, 0), copy / "test.parquet")  # keeps the schema and the metadata
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", str(edl / "best.pt"), str(copy)])
+    assert r.exit_code == 1 and "test.parquet: the test split has no records; evaluate another " \
+        "split" in r.output, r.output
+    r = CliRunner().invoke(cli, ["audit", "--checkpoint", str(edl / "best.pt"), str(copy),
+                                 "--out", str(tmp_path / "audit")])
+    assert r.exit_code == 1 and "the test split is empty; audit the others (--splits " \
+        "train,val)" in r.output, r.output
+    assert not (tmp_path / "audit").exists()
+    r = CliRunner().invoke(cli, ["audit", "--checkpoint", str(edl / "best.pt"), str(copy),
+                                 "--out", str(tmp_path / "audit"), "--splits", "train,val"])
+    assert r.exit_code == 0, r.output

@@ -67,3 +67,12 @@ def test_bad_label_maps(tmp_path, content, match):
     p.write_text(content)
     with pytest.raises(LabelMapError, match=match):
         load_label_map(p)
+
+
+def test_label_matrix_of_no_rows_is_empty():
+    import numpy as np
+
+    from bddoia_tools.labels import N_LABELS, label_matrix
+
+    y = label_matrix([], [], "t")
+    assert y.shape == (0, N_LABELS) and y.dtype == np.int8

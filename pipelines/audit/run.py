@@ -94,6 +94,13 @@ def _split_tables(splits_dir: Path, names: Sequence[str]) -> dict[str, Any]:
     for s in names:
         out[s] = read_table(splits_dir / f"{s}.parquet", f"{s} split table",
                             columns=("split", "file_name", "actions", "reasons"))
+        if not len(out[s]):
+            others = ",".join(n for n in names if n != s)
+            raise ManifestError(f"{splits_dir / f'{s}.parquet'}: the {s} split is empty; audit "
+                                + (f"the others (--splits {others})" if s != "val" else
+                                   "fits its thresholds on val: re-split with a larger val ratio, "
+                                   "or fix --u-threshold and --h-threshold and leave val out of "
+                                   "--splits"))
     return out
 
 
