@@ -533,6 +533,11 @@ def run_query(audit: str | Path, sql: str,
         hint = _name_hint(con, exc)
         if "No files found" in msg or ("does not exist" in msg.lower() and "file" in msg.lower()):
             hint = "; the audit folder may have moved: `bddoia audit --rebuild-db --out AUDIT`"
+        elif "Permission Error" in msg and "Cannot access file" in msg:
+            # the views name the folder the database was built in, outside the folders this
+            # connection may read: the audit was copied (or moved while the old one remains)
+            hint = (f"; the database's views point to another folder, so {audit} was copied or "
+                    f"moved: `bddoia audit --rebuild-db --out {audit}`")
         elif "memory" in msg.lower():
             hint = f"; the query needs more than {memory_limit}: narrow it or raise --memory-limit"
         raise ManifestError(f"query failed: {msg}{hint}") from exc

@@ -130,6 +130,11 @@ def test_rebuild_db_after_move(audit_dir, tmp_path):
 
     moved = tmp_path / "moved"
     shutil.copytree(audit_dir, moved)
+    # a copy's views still name the original folder, which the sandbox does not open: the
+    # error says why and how to fix it
+    r = CliRunner().invoke(cli, ["query", str(moved), "SELECT count(*) FROM label_scores"])
+    assert r.exit_code == 1 and "Permission Error" in r.output, r.output
+    assert f"was copied or moved: `bddoia audit --rebuild-db --out {moved}`" in r.output
     r = CliRunner().invoke(cli, ["audit", "--rebuild-db", "--out", str(moved)])
     assert r.exit_code == 0, r.output
     info = dict(D.run_query(moved, "SELECT key, value FROM audit_info").values.tolist())
