@@ -40,6 +40,7 @@ from bddoia_tools.labels import DEFAULT_LABEL_MAP, LabelMap
 from bddoia_tools.near_dup import NearDupConfig, find_candidates, shortlist, verify_pairs
 from bddoia_tools.oia_format import Dataset, Record, read_dataset, unsafe_path_reason
 from bddoia_tools.outputs import begin_outputs, check_out, commit_outputs
+from bddoia_tools.parallel import available_cpus
 from bddoia_tools.probe_cache import CACHE_DIR, CACHE_FILE, ProbeCache, save
 from bddoia_tools.rules import RuleConfig, describe_violation, label_counts, learn_rules, violations
 from bddoia_tools.schema import (
@@ -444,6 +445,9 @@ def _clean(cfg: CleanConfig, out: Path, force: bool, show_progress: bool | None,
         f"{len(ds.records):,} records in {', '.join(ds.splits)}")
     for n in [*ds.notices, *ds.warnings]:
         say(f"  note: {n}")
+    if cfg.workers > (cpus := available_cpus()):
+        say(f"  note: --workers {cfg.workers} on {cpus} CPU(s): decoding is CPU-bound, so workers "
+            "beyond the CPUs only add start-up and switching (--workers 0 = one per CPU)")
 
     with output_lock(out, COMMAND):
         sweep_stale_temps(out)  # temps of a run killed before it could rename them

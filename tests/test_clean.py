@@ -340,6 +340,18 @@ def test_out_may_not_be_the_dataset_or_hold_foreign_files(fixture_run, tmp_path)
     assert (tmp_path / "notes.txt").read_text() == "mine" and (tmp_path / MANIFEST_FILE).is_file()
 
 
+def test_more_workers_than_cpus_get_a_note(fixture_run, tmp_path):
+    from bddoia_tools.parallel import available_cpus
+
+    root, out, _ = fixture_run
+    lines: list[str] = []
+    n = available_cpus() + 1
+    clean(CleanConfig(root=root, expected_size=SIZE, rules=RULES, workers=n), tmp_path,
+          show_progress=False, log=lines.append)
+    assert any(f"--workers {n} on {n - 1} CPU(s)" in line for line in lines), lines
+    assert (tmp_path / MANIFEST_FILE).read_bytes() == (out / MANIFEST_FILE).read_bytes()
+
+
 def test_expected_size_any(fixture_run, tmp_path):
     root, _out, _ = fixture_run
     res = clean(CleanConfig(root=root, expected_size=None, rules=RULES, workers=1), tmp_path,
