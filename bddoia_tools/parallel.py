@@ -177,8 +177,10 @@ class ThreadPlan:
 
     def describe(self) -> str:
         busy = f", {self.others:.1f} busy with other work" if self.others >= 0.5 else ""
+        over = ("; more torch threads than CPUs wait on each other at every step (slower, "
+                "not faster): --torch-threads 0 chooses" if self.torch_threads > self.cpus else "")
         return (f"{self.cpus} CPUs available{busy}: torch {self.torch_threads} threads, "
-                f"{self.decode_workers} decode workers, OpenCV {self.opencv_threads} thread")
+                f"{self.decode_workers} decode workers, OpenCV {self.opencv_threads} thread{over}")
 
 
 def plan_threads(*, torch_threads: int = 0, decode_workers: int = 0, cpus: int | None = None,

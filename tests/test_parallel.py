@@ -88,7 +88,11 @@ def test_plan_threads(cpus, others, want):
 def test_plan_threads_keeps_what_the_user_asked():
     p = P.plan_threads(torch_threads=3, decode_workers=5, cpus=2, others=0.0)
     assert (p.torch_threads, p.decode_workers, p.share) == (3, 5, 2)
-    assert p.describe() == "2 CPUs available: torch 3 threads, 5 decode workers, OpenCV 1 thread"
+    assert p.describe() == ("2 CPUs available: torch 3 threads, 5 decode workers, OpenCV 1 thread"
+                            "; more torch threads than CPUs wait on each other at every step "
+                            "(slower, not faster): --torch-threads 0 chooses")
+    two = P.plan_threads(torch_threads=2, decode_workers=5, cpus=2, others=0.0)
+    assert two.describe() == "2 CPUs available: torch 2 threads, 5 decode workers, OpenCV 1 thread"
     busy = P.plan_threads(cpus=2, others=1.7)
     assert busy.describe() == ("2 CPUs available, 1.7 busy with other work: torch 1 threads, "
                                "1 decode workers, OpenCV 1 thread")
