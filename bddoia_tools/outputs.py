@@ -105,7 +105,8 @@ def _inside(child: Path, parent: Path) -> bool:
 
 
 def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | None] = (),
-              force: bool = False, allow_bddoia: bool = True) -> Path:
+              force: bool = False, allow_bddoia: bool = True,
+              elsewhere: str = "choose an empty or new --out") -> Path:
     """Check that ``command`` may write into ``out``; raise :class:`OutputExistsError` if not.
 
     Args:
@@ -117,6 +118,8 @@ def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | No
             left alone) and replacing this command's own earlier outputs.
         allow_bddoia: files other bddoia commands wrote do not count as foreign (e.g. ``clean``'s
             folder later holds ``splits/``).
+        elsewhere: the other way out of a folder of foreign files, for a command whose folder is
+            not an ``--out`` (``splits`` writes ``OUT/splits``).
 
     Returns:
         ``out`` as a :class:`Path`.
@@ -142,8 +145,8 @@ def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | No
     if foreign and not force:
         shown = ", ".join(foreign[:5]) + (" …" if len(foreign) > 5 else "")
         raise OutputExistsError(
-            f"{out_p} holds files that bddoia did not write ({shown}); choose an empty or new "
-            "--out, or pass --force to write beside them (they are never deleted)")
+            f"{out_p} holds files that bddoia did not write ({shown}); {elsewhere}, or pass "
+            "--force to write beside them (they are never deleted)")
     return out_p
 
 

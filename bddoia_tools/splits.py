@@ -44,7 +44,7 @@ from bddoia_tools.labels import (
     LabelMap,
 )
 from bddoia_tools.oia_format import source_video_id as _video_of
-from bddoia_tools.outputs import begin_outputs, commit_outputs
+from bddoia_tools.outputs import begin_outputs, check_out, commit_outputs
 from bddoia_tools.schema import SPLITS
 from bddoia_tools.tables import (
     ensure_writable,
@@ -918,6 +918,8 @@ def run_splits(
     sdir = out_dir / SPLITS_DIR
     if sdir.exists() and not sdir.is_dir():
         raise OutputExistsError(f"{sdir} exists and is not a folder; move it or choose another OUT")
+    # a splits folder of files bddoia did not write needs --force (they are left alone)
+    check_out(sdir, command=COMMAND, force=force, elsewhere="move them out of that folder")
     for p in output_paths(out_dir):  # fail before the work, not after it
         ensure_writable(p, force)
     with output_lock(out_dir, COMMAND):  # `clean` holds the same lock while it writes OUT

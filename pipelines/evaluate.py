@@ -30,6 +30,7 @@ import pyarrow as pa
 
 from bddoia_tools.errors import ManifestError
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, label_vector
+from bddoia_tools.outputs import add_owned, check_out
 from bddoia_tools.schema import MANIFEST_FILE, Issue
 from bddoia_tools.tables import (
     ensure_writable,
@@ -177,12 +178,19 @@ def output_paths(out_dir: str | Path, split: str, population: str = "cleaned"
             "predictions": d / f"predictions_{tag}.parquet"}
 
 
+#: ``OUT/.bddoia-evaluate.json``: the evaluation files written into a folder.
+MARKER = "evaluate"
+
+
 def save_evaluation(ev: Evaluation, out_dir: str | Path, *, splits_dir: str | Path,
                     force: bool = False) -> dict[str, Path]:
     """Write the metric row (Parquet + JSON) and the per-image predictions, atomically."""
     paths = output_paths(out_dir, ev.split, ev.population)
     for p in paths.values():
         ensure_writable(p, force)
+    # beside files bddoia did not write only with --force (a run folder's are train's own; the
+    # checkpoint's folder is the default, so the checkpoint is not an input that forbids it)
+    check_out(out_dir, command=MARKER, inputs=[splits_dir], force=force)
     split_file = Path(splits_dir) / f"{ev.split}.parquet"
     meta = provenance("evaluate", {"checkpoint": str(ev.checkpoint), "split": ev.split,
                                    "splits_dir": str(splits_dir), "population": ev.population,
@@ -204,6 +212,7 @@ def save_evaluation(ev: Evaluation, out_dir: str | Path, *, splits_dir: str | Pa
         cols[key] = pa.array([None] * len(pr.file_name) if arr is None
                              else [r.tolist() for r in arr], lst)
     write_parquet(paths["predictions"], pa.table(cols), meta)
+    add_owned(out_dir, MARKER, paths.values())  # so --force may replace them, and only them
     return paths
 
 

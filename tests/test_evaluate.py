@@ -202,3 +202,26 @@ def test_an_empty_split_is_an_error_naming_it(runs, tmp_path):
     r = CliRunner().invoke(cli, ["audit", "--checkpoint", str(edl / "best.pt"), str(copy),
                                  "--out", str(tmp_path / "audit"), "--splits", "train,val"])
     assert r.exit_code == 0, r.output
+
+
+def test_evaluate_beside_foreign_files_needs_force(runs, tmp_path):
+    """A run folder (train's files) takes evaluations as before; a folder of someone's files
+    needs --force and keeps them; evaluate's own earlier files are its to replace."""
+    splits, edl, _ = runs
+    ckpt = str(edl / "best.pt")
+    out = tmp_path / "ev"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", ckpt, str(splits), "--out", str(out)])
+    assert r.exit_code == 1 and "did not write (notes.txt)" in r.output, r.output
+    assert not (out / "eval_test.json").exists()
+    for _ in range(2):
+        r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", ckpt, str(splits), "--out",
+                                     str(out), "--force"])
+        assert r.exit_code == 0, r.output
+    assert (out / "notes.txt").read_text() == "mine"
+    owned = json.loads((out / ".bddoia-evaluate.json").read_text())["files"]
+    assert set(owned) == {"eval_test.json", "eval_test.parquet", "predictions_test.parquet"}
+    r = CliRunner().invoke(cli, ["evaluate", "--checkpoint", ckpt, str(splits), "--split", "val"])
+    assert r.exit_code == 0, r.output  # the default: the checkpoint's own run folder
+    assert (edl / "eval_val.json").is_file()

@@ -477,6 +477,19 @@ def test_cli_refuses_to_overwrite_then_force(tmp_path):
         run_splits(out)
 
 
+def test_a_splits_folder_of_foreign_files_needs_force(tmp_path):
+    out = tmp_path / "o"
+    (out / "splits").mkdir(parents=True)
+    write_manifest(out, [rec("train", f"x{i}.jpg") for i in range(20)], pairs=[])
+    (out / "splits" / "notes.txt").write_text("mine")
+    r = run_cli(out)
+    assert r.exit_code == 1 and "holds files that bddoia did not write (notes.txt); move " \
+        "them out of that folder, or pass --force" in r.output, r.output
+    assert run_cli(out, "--force").exit_code == 0
+    assert run_cli(out, "--force").exit_code == 0  # its own files are not foreign
+    assert (out / "splits" / "notes.txt").read_text() == "mine"
+
+
 def test_original_mode_cli_moves_and_reports(tmp_path):
     out = tmp_path / "o"
     out.mkdir()
