@@ -167,18 +167,15 @@ def apply_transform(img_bgr: np.ndarray, transform: str, params: dict) -> np.nda
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-#: The parameters each transform of :func:`apply_transform` reads; ``noise``'s ``seed`` is
-#: optional (0).
-TRANSFORM_PARAMS = {"hflip": (), "brightness": ("delta",), "contrast": ("factor",),
-                    "colour": ("factor",), "noise": ("sigma",)}
-
-
 def _params_problem(transform: str, params) -> str | None:
     """Why ``params`` cannot drive ``transform`` (a missing or non-numeric parameter), else None;
-    checked when a table is read, so a bad row fails before training starts."""
+    checked when a table is read, so a bad row fails before training starts. The parameter each
+    transform reads is the one :data:`AG_RANGES` names (hflip reads none; ``noise``'s ``seed``
+    is optional)."""
     if not isinstance(params, dict):
         return f"params must be a JSON object, got {params!r}"
-    for key in TRANSFORM_PARAMS.get(transform, ()):
+    if transform in AG_RANGES:
+        key = AG_RANGES[transform][0]
         v = params.get(key)
         if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
             return f"needs a finite number {key!r} in params, got {json.dumps(params)}"
@@ -369,13 +366,13 @@ def reweight_vector(data: SplitData, table: pd.DataFrame, source: str) -> np.nda
         raise ManifestError(f"{source}: reweighting table lacks columns {missing}")
     sub = table[table["split"].astype(str) == data.split]
     names = sub["file_name"].astype(str)
-    weight = pd.to_numeric(sub["weight"], errors="coerce").astype(float)
-    bad = ~np.isfinite(weight.to_numpy()) | (weight.to_numpy() < 0)
+    weight = pd.to_numeric(sub["weight"], errors="coerce").to_numpy(np.float64)
+    bad = ~np.isfinite(weight) | (weight < 0)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ManifestError(f"{source}: {names.iloc[i]}: weight {sub['weight'].iloc[i]!r} is not "
-                            f"a finite number >= 0 ({int(bad.sum())} such rows); weights must be "
-                            "finite and >= 0")
+                            f"a finite number >= 0 ({int(bad.sum())} such rows); give each image "
+                            "a weight >= 0 (1 = unchanged)")
     dup = names.duplicated()
     if dup.any():
         first = names[dup].iloc[0]
@@ -389,7 +386,7 @@ def reweight_vector(data: SplitData, table: pd.DataFrame, source: str) -> np.nda
                             f"({len(unknown)} of {len(names)} rows); the table is from other "
                             "splits: re-run `bddoia audit` on these splits")
     w = np.ones(len(data), np.float32)
-    w[[index[fn] for fn in names]] = weight.to_numpy(np.float32)
+    w[[index[fn] for fn in names]] = weight
     return w
 
 

@@ -530,7 +530,6 @@ def run_query(audit: str | Path, sql: str,
         if fired.is_set():
             raise ManifestError(f"query interrupted after {timeout:g} s; narrow it (WHERE, "
                                 "LIMIT) or raise --timeout") from exc
-        hint = _name_hint(con, exc)
         if "No files found" in msg or ("does not exist" in msg.lower() and "file" in msg.lower()):
             hint = "; the audit folder may have moved: `bddoia audit --rebuild-db --out AUDIT`"
         elif "Permission Error" in msg and "Cannot access file" in msg:
@@ -540,6 +539,8 @@ def run_query(audit: str | Path, sql: str,
                     f"moved: `bddoia audit --rebuild-db --out {audit}`")
         elif "memory" in msg.lower():
             hint = f"; the query needs more than {memory_limit}: narrow it or raise --memory-limit"
+        else:
+            hint = _name_hint(con, exc)
         raise ManifestError(f"query failed: {msg}{hint}") from exc
     finally:
         if timer is not None:
