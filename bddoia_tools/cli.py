@@ -119,7 +119,10 @@ def out_option(help: str = "Output folder.", required: bool = True):
 
 
 def force_option(f):
-    return click.option("--force", is_flag=True, help="Overwrite existing outputs.")(f)
+    return click.option(
+        "--force", is_flag=True,
+        help="Replace this command's earlier outputs, and write beside files bddoia did not "
+             "write (never deleted).")(f)
 
 
 def seed_option(default: int = 0):

@@ -106,7 +106,8 @@ def _inside(child: Path, parent: Path) -> bool:
 
 def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | None] = (),
               force: bool = False, allow_bddoia: bool = True,
-              elsewhere: str = "choose an empty or new --out") -> Path:
+              elsewhere: str = "choose an empty or new --out",
+              own: Iterable[str] = ()) -> Path:
     """Check that ``command`` may write into ``out``; raise :class:`OutputExistsError` if not.
 
     Args:
@@ -120,6 +121,9 @@ def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | No
             folder later holds ``splits/``).
         elsewhere: the other way out of a folder of foreign files, for a command whose folder is
             not an ``--out`` (``splits`` writes ``OUT/splits``).
+        own: top-level names the command writes that are never foreign, whatever the markers
+            say yet (``audit``'s shards start at once: one may have made its table folders
+            before writing its marker).
 
     Returns:
         ``out`` as a :class:`Path`.
@@ -142,6 +146,7 @@ def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | No
     foreign = foreign_entries(out_p) if allow_bddoia else sorted(
         e.name for e in out_p.iterdir() if e.name not in owned_files(out_p, command)
         and not e.name.startswith(_OWN_HIDDEN))
+    foreign = [e for e in foreign if e not in set(own)]
     if foreign and not force:
         shown = ", ".join(foreign[:5]) + (" …" if len(foreign) > 5 else "")
         raise OutputExistsError(

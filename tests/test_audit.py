@@ -492,3 +492,24 @@ def test_folds_with_predictions_is_refused(tmp_path):
                         folds=3, predictions=root / "p.parquet")
     with pytest.raises(ConfigError, match="with --predictions"):
         A.run_audit(cfg)
+
+
+def test_audit_beside_foreign_files_needs_force(audited, tmp_path):
+    root, _ = audited
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(OutputExistsError, match=r"did not write \(notes.txt\).*--force"):
+        A.run_audit(config(root, out=out), predictor=fake_predictor)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    A.run_audit(config(root, out=out, force=True), predictor=fake_predictor,
+                scorer_factory=fake_scorer_factory)
+    assert (out / "notes.txt").read_text() == "mine"
+    # a second shard into the same folder: the first shard's files are not foreign to it
+    for t in A.TABLES:
+        (out / t / "part-0-of-1.parquet").unlink()
+    A.run_audit(config(root, out=out, shard=(0, 2), force=True), predictor=fake_predictor,
+                scorer_factory=fake_scorer_factory)
+    (out / "notes.txt").unlink()
+    A.run_audit(config(root, out=out, shard=(1, 2)), predictor=fake_predictor,
+                scorer_factory=fake_scorer_factory)

@@ -23,9 +23,9 @@ from bddoia_tools.audit_parts import (  # noqa: F401 (re-exported)
 from bddoia_tools.errors import CheckpointError, ConfigError, ManifestError, OutputExistsError
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, label_matrix
 from bddoia_tools.locking import output_lock
-from bddoia_tools.outputs import begin_outputs, commit_outputs
+from bddoia_tools.outputs import begin_outputs, check_out, commit_outputs
 from bddoia_tools.rules import read_report_rules, rules_from_labels
-from bddoia_tools.schema import CLEAN_REPORT_FILE, MANIFEST_FILE, SPLITS
+from bddoia_tools.schema import AUDIT_DB_FILE, CLEAN_REPORT_FILE, MANIFEST_FILE, SPLITS
 from bddoia_tools.sharding import shard_mask
 from bddoia_tools.tables import (
     hash_files,
@@ -108,8 +108,17 @@ def _default_manifest(splits_dir: Path) -> Path:
     return splits_dir.parent / MANIFEST_FILE
 
 
+# Every top-level name an audit (any shard) writes: never foreign to another shard of it.
+AUDIT_NAMES = frozenset((*TABLES, "config", AUDIT_DB_FILE, f"{AUDIT_DB_FILE}.wal"))
+
+
 def _check_outputs(out: Path, shard: tuple[int, int], force: bool) -> None:
-    """Refuse to clobber this shard's parts; refuse (or with --force remove) other layouts."""
+    """Refuse to clobber this shard's parts; refuse (or with --force remove) other layouts.
+
+    A folder holding files no bddoia command wrote is refused without ``force`` (with it they
+    are left alone), as by every other command.
+    """
+    check_out(out, command="audit", force=force, own=AUDIT_NAMES)
     name = part_name(shard)
     for t in TABLES:
         d = out / t
