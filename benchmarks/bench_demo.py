@@ -152,7 +152,7 @@ def _median(runs: list[dict], key: str) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--what", choices=["demo", "train"], default="demo")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-demo"))
     ap.add_argument("--n", type=int, default=2000, help="synthetic images")

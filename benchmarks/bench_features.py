@@ -37,7 +37,7 @@ def _epoch(model, source, batch: int, opt, n_items: int | None = None) -> tuple[
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--splits", type=Path, required=True)
     ap.add_argument("--image-size", default="160x96")
     ap.add_argument("--cache-dir", type=Path, default=Path("/tmp/bddoia-bench-cache"))

@@ -183,7 +183,7 @@ def summary_text(df: pd.DataFrame, ref: str, prefix: str = "",
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-heads"))
     ap.add_argument("--n", type=int, default=1500)
     ap.add_argument("--size", default="160x90")

@@ -48,7 +48,7 @@ def run(name: str, splits: Path, work: Path, cache: Path, **kw) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-ic"))
     ap.add_argument("--n", type=int, default=300)
     ap.add_argument("--size", default="1280x720", help="synth image size (the released size)")

@@ -377,7 +377,7 @@ def print_report(res: dict, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--tune-seeds", type=int, default=2)
     ap.add_argument("--n", type=int, default=1000)

@@ -399,7 +399,7 @@ def rw_only(a, splits: Path, out: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench-phase2"))
     ap.add_argument("--datasets", default="noisy,clean")
     ap.add_argument("--n", type=int, default=1500)

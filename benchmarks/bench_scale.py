@@ -188,7 +188,7 @@ def fit_exponent(ns: list[int], ts: list[float]) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="5000,25000,100000")
     ap.add_argument("--render", default="192x108", help="render size of each scene, WxH")
     ap.add_argument("--near-frac", type=float, default=0.05)

@@ -55,7 +55,7 @@ def run(name: str, splits: Path, work: Path, **kw) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/bddoia-bench"))
     ap.add_argument("--n", type=int, default=3000)
     ap.add_argument("--size", default="320x180", help="synth image size")

@@ -65,7 +65,7 @@ def run_one(work: Path, seed: int, lr: float, epochs: int | None, reuse: bool,
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True, help="demo_seeds.py's --work")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--lrs", default="1e-3,2e-3,4e-3,8e-3")

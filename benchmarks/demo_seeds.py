@@ -37,7 +37,7 @@ def run_seed(work: Path, seed: int, reuse: bool) -> dict:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--reuse", action="store_true", help="read existing demo_summary.json files")
