@@ -22,11 +22,14 @@ Layout under ``OUT``::
 from __future__ import annotations
 
 import math
+import platform
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from bddoia_tools import clean as C
 from bddoia_tools import splits as SP
@@ -75,9 +78,9 @@ class DemoConfig:
     hidden: int = 64
     width: int = 32  # tiny backbone width
     workers: int = 0  # synth/clean processes (0 = all cores)
-    # One torch thread whatever the machine: the digits then depend on the seed and the library
-    # versions only, not on the CPUs or the load (the float summation order changes with the
-    # thread count), and a 1-thread epoch of this small model is as fast as a 2-thread one on
+    # One torch thread whatever the machine: on one machine the digits then depend on the seed
+    # and the library versions only, not on the CPUs found or the load (the float summation
+    # order changes with the thread count; also with the CPU's instruction set, README), and a 1-thread epoch of this small model is as fast as a 2-thread one on
     # a quiet 2-core machine and several times faster beside other work (docs/MODEL.md).
     torch_threads: int = 1
     explain: int = 3  # explanation figures of the most ambiguous test images
@@ -292,9 +295,27 @@ def run_demo(cfg: DemoConfig, log: Callable[[str], None] = print,
     done("report", t0, f"{len(rep.figures)} figure files")
 
     res.seconds["total"] = round(time.perf_counter() - t_all, 2)
-    write_json_atomic(p["summary"], {"config": cfg.to_dict(), **res.to_dict()})
+    write_json_atomic(p["summary"], {"config": cfg.to_dict(), **res.to_dict(),
+                                     "machine": machine()})
     write_marker(cfg.out, COMMAND, [p["summary"].name])
     return res
+
+
+def machine() -> dict[str, str]:
+    """What the demo's digits depend on besides the seed: the CPU and the kernels torch picked
+    for it (AVX-512 and AVX2 kernels sum in other orders), and the library versions."""
+    import cv2
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f
+                        if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "numpy": np.__version__, "opencv": cv2.__version__}
 
 
 def _explain_top(checkpoint: Path, p: dict[str, Path], n: int) -> list[Path]:

@@ -175,7 +175,7 @@ def main() -> None:
         ap.error("--rounds must be >= 1")
     a.work = a.work.resolve()  # the children run in the checkout they import
     sys.path.insert(0, str(HERE))
-    from bddoia_tools.demo import DemoConfig
+    from bddoia_tools.demo import DemoConfig, machine
 
     defaults = DemoConfig(out=a.work)
     if a.epochs is None:
@@ -189,6 +189,9 @@ def main() -> None:
     print(f"{what}; {os.cpu_count()} CPUs, {len(os.sched_getaffinity(0))} in this process's "
           f"affinity{', pinned to 2' if a.pin else ''}; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    m = machine()  # the digits depend on these besides the seed (README, "Same seed, same digits")
+    print(f"CPU {m['cpu']} (torch kernels {m['torch_cpu_capability']}); torch {m['torch']}, "
+          f"numpy {m['numpy']}, OpenCV {m['opencv']}", flush=True)
     checkouts = [("this", HERE)]
     if a.baseline_src is not None:
         checkouts.append(("baseline", a.baseline_src.resolve()))

@@ -7,6 +7,7 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
+import torch
 from click.testing import CliRunner
 
 from bddoia_tools.cli import cli
@@ -68,6 +69,9 @@ def test_demo_end_to_end_small(tmp_path):
     assert set(summary["metrics"]) == {"phase 1", "phase 2"}
     assert set(summary["metrics"]["phase 1"]) == set(SUMMARY_COLUMNS)
     assert summary["clean"]["records"] > summary["clean"]["kept"] > 0
+    # what the digits depend on besides the seed is recorded
+    assert summary["machine"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert summary["machine"]["torch"] == torch.__version__ and summary["machine"]["cpu"]
     for key in ("phase 1", "phase 2"):
         assert Path(summary["checkpoints"][key]).is_file()
     assert (out / "audit" / "audit.duckdb").is_file()
