@@ -126,6 +126,59 @@ def run_cleanvision(folder: Path, workers: int) -> list[list[str]]:
 RUNNERS = {"bddoia": run_bddoia, "imagededup": run_imagededup, "cleanvision": run_cleanvision}
 
 
+def decoder_costs(folder: Path, n: int, repeat: int = 3) -> None:
+    """Print each JPEG decoder's milliseconds per image on ``n`` images of ``folder``, on one
+    thread, from bytes already in memory (the fastest of ``repeat`` passes), and what that caps
+    2 cores at: decoding is what bounds ``clean``'s images/s once the other stages are cheap.
+
+    ``IMREAD_REDUCED_GRAYSCALE_8`` is what clean decodes; the others are the alternatives: a
+    smaller reduction, a full grey decode, PIL's draft mode and simplejpeg (libjpeg-turbo with
+    its own scaling; only if installed, it is not a dependency).
+    """
+    import hashlib
+    import io
+
+    import cv2
+    import numpy as np
+    from PIL import Image
+
+    cv2.setNumThreads(1)
+    files = sorted(folder.glob("*.jpg"))[:n]
+    blobs = [f.read_bytes() for f in files]
+    arrays = [np.frombuffer(b, np.uint8) for b in blobs]
+
+    def pil_draft(b: bytes) -> None:
+        im = Image.open(io.BytesIO(b))
+        im.draft("L", (im.width // 8, im.height // 8))
+        im.load()
+
+    decoders = {
+        "sha256 (for scale)": lambda i: hashlib.sha256(blobs[i]).digest(),
+        "OpenCV REDUCED_GRAYSCALE_8 (clean's)":
+            lambda i: cv2.imdecode(arrays[i], cv2.IMREAD_REDUCED_GRAYSCALE_8),
+        "OpenCV REDUCED_GRAYSCALE_4": lambda i: cv2.imdecode(arrays[i], cv2.IMREAD_REDUCED_GRAYSCALE_4),
+        "OpenCV full grey": lambda i: cv2.imdecode(arrays[i], cv2.IMREAD_GRAYSCALE),
+        "PIL draft L 1/8": lambda i: pil_draft(blobs[i]),
+    }
+    if importlib.util.find_spec("simplejpeg") is not None:
+        import simplejpeg
+
+        decoders["simplejpeg GRAY 1/8"] = lambda i: simplejpeg.decode_jpeg(
+            blobs[i], colorspace="GRAY", min_width=1, min_height=1)
+    mean_kb = sum(map(len, blobs)) / len(blobs) / 1024
+    print(f"{len(blobs)} JPEGs of {folder} in memory (mean {mean_kb:.0f} KB), one thread, "
+          f"fastest of {repeat} passes")
+    print(f"{'decoder':40s} {'ms/image':>9s} {'2-core cap, images/s':>21s}")
+    for name, fn in decoders.items():
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            for i in range(len(blobs)):
+                fn(i)
+            best = min(best, (time.perf_counter() - t0) / len(blobs))
+        print(f"{name:40s} {best * 1e3:9.2f} {2 / best:21.0f}")
+
+
 def imagededup_sweep(folder: Path, truth: dict, thresholds: list[int], workers: int) -> None:
     """imagededup PHash at each ``max_distance_threshold`` (its one documented knob; default 10)
     on one encoding: recall and hard-negative false flags per threshold, so the comparison can
@@ -374,6 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--imagededup-thresholds", default=None, metavar="T,T,...",
                     help="only print imagededup PHash's recall and false flags at each "
                     "max_distance_threshold (e.g. 0,2,4,6,8,10,12,16)")
+    ap.add_argument("--decoders", type=int, default=0, metavar="N",
+                    help="only print each JPEG decoder's ms per image on N images of the folder "
+                    "(one thread) and the 2-core cap that gives")
     ap.add_argument("--child", choices=TOOLS, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -389,7 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         calibrate(args.calibrate, (w, h))
         return 0
     # the peers are needed only after the folder is built (minutes at scale): check them first
-    needed = {"psutil"} | ({"imagededup", "cleanvision"} & set(args.tools.split(",")))
+    needed = set() if args.decoders else (
+        {"psutil"} | ({"imagededup", "cleanvision"} & set(args.tools.split(","))))
     missing = sorted(m for m in needed if importlib.util.find_spec(m) is None)
     if missing:
         sys.exit(f"Error: {', '.join(missing)} not installed (this benchmark's peers and "
@@ -405,6 +462,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"folder {folder}: {n} images {truth['size'][0]}x{truth['size'][1]}; "
           f"{len(truth['exact'])} exact pairs, {len(truth['near'])} near pairs, "
           f"{len(truth['hard'])} hard negatives; {args.workers} workers on {os.cpu_count()} cores")
+    if args.decoders:
+        decoder_costs(folder, args.decoders)
+        return 0
     if args.imagededup_thresholds:
         imagededup_sweep(folder, truth, [int(t) for t in args.imagededup_thresholds.split(",")],
                          args.workers)
