@@ -80,8 +80,9 @@ class DemoConfig:
     workers: int = 0  # synth/clean processes (0 = all cores)
     # One torch thread whatever the machine: on one machine the digits then depend on the seed
     # and the library versions only, not on the CPUs found or the load (the float summation
-    # order changes with the thread count; also with the CPU's instruction set, README), and a 1-thread epoch of this small model is as fast as a 2-thread one on
-    # a quiet 2-core machine and several times faster beside other work (docs/MODEL.md).
+    # order changes with the thread count; also with the CPU's instruction set, README), and a
+    # 1-thread epoch of this small model is as fast as a 2-thread one on a quiet 2-core machine
+    # and several times faster beside other work (docs/MODEL.md).
     torch_threads: int = 1
     explain: int = 3  # explanation figures of the most ambiguous test images
     force: bool = False

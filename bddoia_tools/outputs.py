@@ -146,7 +146,8 @@ def check_out(out: str | Path, *, command: str, inputs: Iterable[str | Path | No
     foreign = foreign_entries(out_p) if allow_bddoia else sorted(
         e.name for e in out_p.iterdir() if e.name not in owned_files(out_p, command)
         and not e.name.startswith(_OWN_HIDDEN))
-    foreign = [e for e in foreign if e not in set(own)]
+    own = set(own)
+    foreign = [e for e in foreign if e not in own]
     if foreign and not force:
         shown = ", ".join(foreign[:5]) + (" …" if len(foreign) > 5 else "")
         raise OutputExistsError(
