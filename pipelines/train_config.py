@@ -261,17 +261,26 @@ def _conforms(v: Any, tp: Any) -> bool:
     return True
 
 
+#: (singular, plural) of the JSON values a config field type takes, for a config error.
+_NOUNS = {int: ("an integer", "integers"), float: ("a number", "numbers"),
+          str: ("a string", "strings")}
+
+
 def _describe(tp: Any) -> str:
-    """``str | None`` -> "a string or null", for a config error."""
+    """``str | None`` -> "a string or null", ``tuple[float, ...]`` -> "a list of numbers"."""
     if get_origin(tp) in (Union, types.UnionType):
         return " or ".join(_describe(a) for a in get_args(tp))
     if get_origin(tp) is tuple:
         args = get_args(tp)
+        many = _NOUNS.get(args[0], (None, str(args[0])))[1]
         if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_describe(args[0]).split(' ', 1)[1]}s"
-        return f"a list of {len(args)} {_describe(args[0]).split(' ', 1)[1]}s"
-    return {type(None): "null", bool: "true or false", int: "an integer", float: "a number",
-            str: "a string"}.get(tp, str(tp))
+            return f"a list of {many}"
+        return f"a list of {len(args)} {many}"
+    if tp is type(None):
+        return "null"
+    if tp is bool:
+        return "true or false"
+    return _NOUNS.get(tp, (str(tp),))[0]
 
 
 def _short(v: Any) -> str:

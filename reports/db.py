@@ -540,7 +540,7 @@ def run_query(audit: str | Path, sql: str,
         elif "memory" in msg.lower():
             hint = f"; the query needs more than {memory_limit}: narrow it or raise --memory-limit"
         else:
-            hint = _name_hint(con, exc)
+            hint = _name_hint(con, msg, str(exc))
         raise ManifestError(f"query failed: {msg}{hint}") from exc
     finally:
         if timer is not None:
@@ -548,16 +548,15 @@ def run_query(audit: str | Path, sql: str,
         con.close()
 
 
-def _name_hint(con, exc: Exception) -> str:
+def _name_hint(con, first: str, full: str) -> str:
     """For a query naming an unknown table: the tables and views there are; for an unknown
-    column: DuckDB's own candidates (its message's second line, which the first line drops)."""
-    msg = str(exc).strip()
-    first = _first_line(exc)
+    column: DuckDB's own candidates (the second line of its message ``full``, which its first
+    line ``first`` drops)."""
     if first.startswith("Catalog Error") and "does not exist" in first:
         rows = con.execute("SELECT table_name FROM information_schema.tables "
                            "WHERE table_schema = 'main' ORDER BY table_name").fetchall()
         return f"; tables and views: {', '.join(r[0] for r in rows)}"
-    lines = msg.splitlines()
+    lines = full.strip().splitlines()
     if first.startswith("Binder Error") and len(lines) > 1 and lines[1].startswith("Candidate"):
         return f"; {lines[1].strip()}"
     return ""
