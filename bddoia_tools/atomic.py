@@ -29,9 +29,10 @@ from bddoia_tools.errors import BddoiaError, OutputError, describe_os_error, non
 #: one's; ``<host>`` (8 hex digits of the host name's hash) says whose pid it is, so a folder
 #: shared between machines (NFS) never loses another machine's temp to this one's pid check.
 TEMP_SUFFIX = ".bddoia-tmp"
-#: (A DuckDB file built in such a temp may leave its ``<temp>.wal`` beside it. Temps written
-#: before the host tag existed have none: they are treated as this host's.)
-_TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)(?:\.h(?P<host>[0-9a-f]{8}))?\.[A-Za-z0-9_]+"
+#: The whole pattern, host tag included, must match before a sweep removes anything: a file a
+#: person named ``.x.123.y.bddoia-tmp`` is not this toolkit's and is kept. (A DuckDB file built
+#: in such a temp may leave its ``<temp>.wal`` beside it.)
+_TEMP_RE = re.compile(r"^\..+\.(?P<pid>\d+)\.h(?P<host>[0-9a-f]{8})\.[A-Za-z0-9_]+"
                       + re.escape(TEMP_SUFFIX) + r"(\.wal)?$")
 #: Another host's temp is removed only when it has not changed for this long (its writer's pid
 #: cannot be asked from here; no write of this toolkit takes a day).
@@ -126,7 +127,7 @@ def sweep_stale_temps(folder: str | Path, *, now: float | None = None) -> list[P
         is_dir = e.is_dir(follow_symlinks=False)
         if m is None or not (is_dir or e.is_file(follow_symlinks=False)):
             continue
-        if m["host"] is not None and m["host"] != mine:
+        if m["host"] != mine:
             try:  # its pid means nothing here: only its age can say it is dead
                 age = (time.time() if now is None else now) - e.stat(follow_symlinks=False).st_mtime
             except FileNotFoundError:

@@ -1,4 +1,4 @@
-"""A partial audit never looks complete (issue 16.7): each shard's files are one output with a
+"""A partial audit never looks complete: each shard's files are one output with a
 commit marker (``AUDIT/.bddoia-audit-part-<i>-of-<n>.json``, bddoia_tools.outputs); the database
 records ``complete = false`` and which shards are missing, and `audit`, `audit --rebuild-db`,
 `query` and `report` say so."""
@@ -13,6 +13,7 @@ import pytest
 from click.testing import CliRunner
 from test_audit import config, fake_predictor, fake_scorer_factory, make_audit_fixture
 
+from bddoia_tools.atomic import host_tag
 from bddoia_tools.cli import cli
 from bddoia_tools.errors import ManifestError
 from bddoia_tools.outputs import read_marker
@@ -142,9 +143,9 @@ def test_stale_temps_of_the_db_build_and_the_shards_are_swept(root, tmp_path):
     out = tmp_path / "temps"
     _run(root, out, (0, 1))
     dead = 2**22 + 12345  # above any pid_max default: no such process
-    stale = [out / f".audit.duckdb.{dead}.abc123.bddoia-tmp",
-             out / f".audit.duckdb.{dead}.abc123.bddoia-tmp.wal",
-             out / "label_scores" / f".part-0-of-1.parquet.{dead}.x1.bddoia-tmp"]
+    stale = [out / f".audit.duckdb.{dead}.h{host_tag()}.abc123.bddoia-tmp",
+             out / f".audit.duckdb.{dead}.h{host_tag()}.abc123.bddoia-tmp.wal",
+             out / "label_scores" / f".part-0-of-1.parquet.{dead}.h{host_tag()}.x1.bddoia-tmp"]
     for p in stale:
         p.write_bytes(b"x" * 10)
     build_database(out)

@@ -1,4 +1,4 @@
-"""Issue 16.8/16.12 for train, audit, report, explain, export and apply: a full disk at any of
+"""For train, audit, report, explain, export and apply: a full disk at any of
 their writes gives one `Error:` line and exit 1, leaves no temp file and nothing that reads as
 complete; a killed run's temps (of a dead pid) are swept by the next run."""
 
@@ -14,6 +14,7 @@ from test_apply import make_dataset
 from test_audit import config, fake_predictor, fake_scorer_factory, make_audit_fixture
 from test_reliability_oserrors import _assert_error, _fail_on_write, _no_temps
 
+from bddoia_tools.atomic import host_tag
 from bddoia_tools.cli import cli
 from bddoia_tools.outputs import incomplete_reasons, read_marker
 from bddoia_tools.pipelines import audit as A
@@ -24,7 +25,7 @@ DEAD = 2**22 + 4321  # above any default pid_max: no such process
 
 def _stale(folder: Path, name: str) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
-    p = folder / f".{name}.{DEAD}.abc.bddoia-tmp"
+    p = folder / f".{name}.{DEAD}.h{host_tag()}.abc.bddoia-tmp"
     p.write_bytes(b"x" * 64)
     return p
 
@@ -104,7 +105,7 @@ def test_audit_cli_disk_full_is_an_error_line(run, tmp_path, monkeypatch):
 
 def test_report_disk_full_leaves_no_report(audited, tmp_path, monkeypatch):
     out = tmp_path / "rep"
-    stale_dir = tmp_path / f".rep.{DEAD}.abc.bddoia-tmp"
+    stale_dir = tmp_path / f".rep.{DEAD}.h{host_tag()}.abc.bddoia-tmp"
     stale_dir.mkdir()
     (stale_dir / "index.html").write_text("old")
     _fail_on_write(monkeypatch, 1, errno.ENOSPC, "No space left on device")
@@ -121,7 +122,7 @@ def _failing_write_text(self, *a, **kw):
 
 def test_report_sweeps_a_killed_runs_temp_folder(audited, tmp_path):
     out = tmp_path / "rep"
-    stale_dir = tmp_path / f".rep.{DEAD}.abc.bddoia-tmp"
+    stale_dir = tmp_path / f".rep.{DEAD}.h{host_tag()}.abc.bddoia-tmp"
     stale_dir.mkdir()
     (stale_dir / "index.html").write_text("old")
     res = CliRunner().invoke(cli, ["report", str(audited / "audit"), "--out", str(out)])

@@ -1,4 +1,4 @@
-"""Issue 16.12: temp files of a killed run are recognisable and removed by the next run; temps of
+"""Temp files of a killed run are recognisable and removed by the next run; temps of
 live runs and files that are not this toolkit's temps are kept."""
 
 from __future__ import annotations
@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 
 from click.testing import CliRunner
 
@@ -53,9 +54,11 @@ def test_another_hosts_temp_is_kept_until_it_is_a_day_old(tmp_path):
 
 def test_sweep_removes_only_dead_runs_temps(tmp_path):
     dead = _dead_pid()
-    stale = tmp_path / f".manifest.parquet.{dead}.ab12_x{TEMP_SUFFIX}"
-    live = tmp_path / f".duplicates.parquet.{os.getpid()}.cd34{TEMP_SUFFIX}"
+    stale = tmp_path / f".manifest.parquet.{dead}.h{host_tag()}.ab12_x{TEMP_SUFFIX}"
+    live = tmp_path / f".duplicates.parquet.{os.getpid()}.h{host_tag()}.cd34{TEMP_SUFFIX}"
     foreign = [
+        tmp_path / f".labels.{dead}.ab12{TEMP_SUFFIX}",  # no host tag: a person's file, not ours
+        tmp_path / f".labels.{dead}.h{host_tag()[:7]}.ab12{TEMP_SUFFIX}",  # a short host tag
         tmp_path / f".notes.{dead}.tmp",  # another tool's temp
         tmp_path / f"manifest.parquet.{dead}.ab{TEMP_SUFFIX}",  # no leading dot: not ours
         tmp_path / f".x.notapid.ab{TEMP_SUFFIX}",
@@ -68,6 +71,8 @@ def test_sweep_removes_only_dead_runs_temps(tmp_path):
     deeper = sub / stale.name
     deeper.write_bytes(b"x")  # only the folder itself is swept
     assert sweep_stale_temps(tmp_path) == [stale]
+    # a name that is not quite the toolkit's is kept however old it is
+    assert sweep_stale_temps(tmp_path, now=time.time() + 2 * FOREIGN_TEMP_AGE_S) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         [live.name, *(p.name for p in foreign), "sub"])
     assert deeper.exists()
@@ -96,9 +101,9 @@ def test_clean_and_splits_rerun_sweep_their_folders(tmp_path):
     dead = _dead_pid()
     out.mkdir()
     (out / "splits").mkdir()
-    planted = [out / f".manifest.parquet.{dead}.q1{TEMP_SUFFIX}",
-               out / "splits" / f".train.parquet.{dead}.q2{TEMP_SUFFIX}"]
-    kept = [out / f".clean_report.json.{os.getpid()}.q3{TEMP_SUFFIX}", out / "my_notes.txt",
+    planted = [out / f".manifest.parquet.{dead}.h{host_tag()}.q1{TEMP_SUFFIX}",
+               out / "splits" / f".train.parquet.{dead}.h{host_tag()}.q2{TEMP_SUFFIX}"]
+    kept = [out / f".clean_report.json.{os.getpid()}.h{host_tag()}.q3{TEMP_SUFFIX}", out / "my_notes.txt",
             out / "splits" / ".keep.tmp"]
     for p in planted + kept:
         p.write_bytes(b"x")
@@ -121,7 +126,7 @@ def test_synth_builds_in_a_toolkit_temp_and_sweeps_a_killed_runs_stage(tmp_path)
     from bddoia_tools.synth import generate
 
     dead = _dead_pid()
-    stage = tmp_path / f".ds.{dead}.k1{TEMP_SUFFIX}"  # what a SIGKILLed synth leaves beside OUT
+    stage = tmp_path / f".ds.{dead}.h{host_tag()}.k1{TEMP_SUFFIX}"  # what a SIGKILLed synth leaves beside OUT
     (stage / "data").mkdir(parents=True)
     (stage / "data" / "a.jpg").write_bytes(b"half")
     mine = tmp_path / "mine"  # the user's folder beside OUT is left alone
