@@ -4,8 +4,8 @@ The lock is the file ``OUT/.bddoia.lock`` with an exclusive ``flock`` held on it
 run; the file's text (the holder's pid, host and command) is only for the message a refused run
 prints. The kernel drops the ``flock`` the moment its holder dies (even by SIGKILL), so a stale
 lock needs no takeover step that two processes could both win: whoever gets the ``flock`` holds
-the folder, atomically. (The old scheme, "read the pid, it is dead, unlink and re-create", let
-two takers of one stale lock both succeed: issue 16.5.)
+the folder, atomically. (Reading a dead holder's pid, unlinking and re-creating the lock file would let two
+takers of one stale lock both succeed.)
 
 A holder unlinks the file before it lets go of the ``flock``; a taker that opened the file just
 before the unlink gets a ``flock`` on a file no longer at the path, sees that (the path names

@@ -1,5 +1,5 @@
-"""The demo (or a fixed short training run) quiet and beside two busy processes (issues 15.5,
-16.14): wall time, CPU time and the busy/quiet ratio, for this checkout and optionally a baseline.
+"""The demo (or a fixed short training run) quiet and beside two busy processes: wall time, CPU
+time and the busy/quiet ratio, for this checkout and optionally a baseline.
 
     python benchmarks/bench_demo.py --what demo                      # the demo, n = 2000
     python benchmarks/bench_demo.py --what train --epochs 4 --baseline-src /tmp/base

@@ -1,4 +1,4 @@
-"""Out-of-fold audit at cached-feature speed (issue 15.6): K fold models for the released train
+"""Out-of-fold audit at cached-feature speed: K fold models for the released train
 split's 16,082 images, trained on cached features, against the main run's own training.
 
 With a frozen extractor (``oia-r50``, ``tiny --freeze-backbone``) ``bddoia audit --folds K``

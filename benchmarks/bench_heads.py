@@ -1,4 +1,4 @@
-"""EDL vs BCE head on the same data, steps, seeds and start: per-label action F1 (issue 13).
+"""EDL vs BCE head on the same data, steps, seeds and start: per-label action F1.
 
     python benchmarks/bench_heads.py --work /tmp/bench_heads            # frozen CNN, cached features
     python benchmarks/bench_heads.py --work /tmp/bench_heads --trainable # the tiny CNN trained too
@@ -37,8 +37,8 @@ from bench_phase2 import prepare  # the same data recipe as the phase-2 benchmar
 
 from bddoia_tools.pipelines.metrics import f1_per_label, roc_counts, samples_prf
 
-#: The EDL objective before issue 13's logit BCE (softplus evidence, no logit BCE): the base
-#: of the earlier screen, spelled out so a variant keeps its meaning when the defaults move.
+#: The EDL objective with softplus evidence and no logit BCE: the base of the screen,
+#: spelled out so a variant keeps its meaning when the defaults move.
 SOFTPLUS = {"head": "edl", "evidence": "softplus", "logit_bce": 0.0}
 #: Named head/objective settings (TrainConfig fields). ``edl`` is the EDL default (now exp
 #: evidence + logit BCE 2, the same settings as ``edl_exp_lbce2``).

@@ -1,4 +1,4 @@
-"""Training that decodes once (issue 15.3): images/s per epoch without and with the decoded-image
+"""Training that decodes once: images/s per epoch without and with the decoded-image
 cache, in one run, on the same synthetic images and the same trainable tiny model.
 
     python benchmarks/bench_image_cache.py --work /tmp/bench-ic --n 300 --size 1280x720

@@ -34,7 +34,7 @@ labelings. If the perfect detector does not clear the bar, no RW table can.
 ``--flag-precision`` (same folder, ``--audit-name``) asks whether flipping the labels RW's flag
 contradicts would do better: their precision against the planted truth (nothing is trained).
 
-Bar (issue 13): on the noisy set "all" beats the control on action F1all with the CI's lower
+Bar: on the noisy set "all" beats the control on action F1all with the CI's lower
 bound > 0; on the clean set the CI includes or exceeds 0. The script says PASS/MISS for both
 test labelings of the noisy set; it never tunes on test.
 """

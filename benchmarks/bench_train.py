@@ -1,4 +1,4 @@
-"""Quality bar of the tiny model on synthetic BDD-OIA (issue 5), with the CPU time taken.
+"""Quality bar of the tiny model on synthetic BDD-OIA, with the CPU time taken.
 
     python benchmarks/bench_train.py --work /tmp/bench --n 3000
 

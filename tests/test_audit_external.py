@@ -1,4 +1,4 @@
-"""``bddoia audit --predictions`` (issue 14.4): Beta parameters give the checkpoint path's tables
+"""``bddoia audit --predictions``: Beta parameters give the checkpoint path's tables
 exactly; probabilities only give p and H, null columns for what needs Beta, and a notice."""
 
 from __future__ import annotations

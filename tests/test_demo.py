@@ -91,7 +91,7 @@ def test_demo_end_to_end_small(tmp_path):
 
 
 def test_demo_digits_do_not_depend_on_the_cpus_or_the_load(tmp_path, monkeypatch):
-    """Issue 14.9: the demo trains with one torch thread whatever the machine, so the CPUs it
+    """The demo trains with one torch thread whatever the machine, so the CPUs it
     finds and the load beside it (which size the decode workers and process pools) do not move
     its numbers: two runs on "different machines" agree to the last bit."""
     import pandas as pd

@@ -1,4 +1,4 @@
-"""The feature cache with several writers at once (sharded extraction, issue 8)."""
+"""The feature cache with several writers at once (sharded extraction)."""
 
 import multiprocessing as mp
 

@@ -56,7 +56,7 @@ def test_failed_run_leaves_no_empty_folder(tmp_path):
     assert (out / "table.parquet").exists() and not (out / LOCK_NAME).exists()
 
 
-# ----------------------------------------------------------------------------- issue 16.5
+# ----------------------------------------------------------------------------- stale locks
 
 
 def _dead_pid() -> int:
@@ -83,7 +83,7 @@ def _taker(folder: str, seen: str, rounds: int, start, tried) -> None:
 
 @pytest.mark.parametrize(
     ("n_procs", "rounds"),
-    [(6, 12), pytest.param(20, 40, marks=pytest.mark.slow)],  # issue 16.5: 20 takers, 40 rounds
+    [(6, 12), pytest.param(20, 40, marks=pytest.mark.slow)],  # 20 takers, 40 rounds
 )
 def test_many_concurrent_takers_of_a_stale_lock_exactly_one_wins(tmp_path, n_procs, rounds):
     import multiprocessing as mp

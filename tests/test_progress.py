@@ -1,4 +1,4 @@
-"""Progress and logs (issue 14.6): plain lines without a TTY, one line per epoch, --quiet, --log-file."""
+"""Progress and logs: plain lines without a TTY, one line per epoch, --quiet, --log-file."""
 
 from __future__ import annotations
 

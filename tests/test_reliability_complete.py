@@ -1,4 +1,4 @@
-"""Issue 16.7 (clean and splits): a multi-file output is complete only when its marker says so;
+"""Clean and splits: a multi-file output is complete only when its marker says so;
 readers refuse a folder whose last run did not finish or whose parts changed."""
 
 from __future__ import annotations

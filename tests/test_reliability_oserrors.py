@@ -1,4 +1,4 @@
-"""Issue 16.8: OS errors (disk full, ``ulimit -f``, /proc, a file on the way, a non-UTF-8 name,
+"""OS errors (disk full, ``ulimit -f``, /proc, a file on the way, a non-UTF-8 name,
 permission denied) give ``Error: ...`` and exit 1, never a traceback, and leave no temp file and
 nothing that looks complete."""
 

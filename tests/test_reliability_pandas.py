@@ -1,4 +1,4 @@
-"""Issue 16.2: placeholder records (no file name, no video) flow through reader, clean and splits
+"""Placeholder records (no file name, no video) flow through reader, clean and splits
 under pandas 2 (missing string = None) and pandas 3 (missing string = NaN) alike."""
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def test_shared_videos_skips_every_spelling_of_missing(hole):
 
 
 def _placeholder_dataset(root):
-    """A 40-image synth copy whose train file gains the three placeholder kinds of issue 16.2."""
+    """A 40-image synth copy whose train file gains the three placeholder kinds."""
     res = CliRunner().invoke(cli, ["synth", str(root), "--n", "40", "--size", "160x90",
                                    "--no-defects", "--workers", "1"])
     assert res.exit_code == 0, res.output
