@@ -262,7 +262,7 @@ def test_query_never_imports_torch(audit_dir):
     assert "one" in r.stdout
 
 
-# ----------------------------------------------------------------------------- the sandbox, round 2
+# ----------------------------------------------------------------------------- the sandbox: a tampered audit
 
 
 def _tampered_copy(audit_dir: Path, tmp_path: Path, info: dict[str, str]) -> Path:
