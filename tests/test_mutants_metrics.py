@@ -11,15 +11,19 @@ import pytest
 
 from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS
 from bddoia_tools.pipelines.metrics import (
+    _divide,
     auroc,
     classification_table,
     decide,
     ece,
+    f1_per_label,
     format_table,
+    reliability_bins,
     risk_coverage,
     roc_auc,
     roc_counts,
     roc_points,
+    samples_prf,
 )
 
 R0, R5 = N_ACTIONS + 0, N_ACTIONS + 5
@@ -171,3 +175,58 @@ def test_format_table_exact():
     ]
     assert format_table(rows, cols, digits=1).splitlines()[2] == \
         "longer-run" + "  " + " 0.3" + "  " + "    —" + "  " + "      —"  # widths 4, 5, 7
+
+
+def test_reliability_bins_hand_computed():
+    """Four bins over [0.5, 1] with edges 0.625, 0.75, 0.875 (exact in binary). Entries (y, p) ->
+    confidence, right?, bin: (1, 0.9) 0.9 yes 3; (0, 0.1) 0.9 yes 3; (0, 1.0) 1.0 no 3 (the top
+    edge is in the last bin); (1, 0.625) 0.625 yes 1 (an edge starts its bin); (0, 0.3) 0.7 yes 1;
+    (1, 0.5) 0.5 no 0 (0.5 is not above 1/2); (0, 0.25) 0.75 yes 2."""
+    y = np.array([[1, 0, 0, 1, 0, 1, 0]])  # any shape
+    p = [[0.9, 0.1, 1.0, 0.625, 0.3, 0.5, 0.25]]
+    bins = reliability_bins(y, p, n_bins=4)
+    assert set(bins) == {"edges", "confidence", "accuracy", "count"}
+    assert bins["edges"].tolist() == [0.5, 0.625, 0.75, 0.875, 1.0]
+    assert bins["count"].tolist() == [1, 2, 1, 3]
+    np.testing.assert_allclose(bins["accuracy"], [0.0, 1.0, 1.0, 2 / 3])
+    np.testing.assert_allclose(bins["confidence"], [0.5, (0.625 + 0.7) / 2, 0.75, 2.8 / 3])
+
+
+def test_reliability_bins_default_ten_bins_leave_empty_bins_nan():
+    """Confidences 0.52 (bin 0, right), 0.97 twice (bin 9, right), 0.66 (bin 3, wrong)."""
+    bins = reliability_bins(np.array([1, 1, 0, 0]), np.array([0.52, 0.97, 0.03, 0.66]))
+    np.testing.assert_allclose(bins["edges"], np.linspace(0.5, 1.0, 11))
+    assert bins["count"].tolist() == [1, 0, 0, 1, 0, 0, 0, 0, 0, 2]
+    nan = float("nan")
+    np.testing.assert_allclose(bins["accuracy"], [1, nan, nan, 0, nan, nan, nan, nan, nan, 1])
+    np.testing.assert_allclose(bins["confidence"],
+                               [0.52, nan, nan, 0.66, nan, nan, nan, nan, nan, 0.97])
+
+
+def test_ece_bin_edges_and_the_last_bin():
+    """Confidences 0.72 (bin 4, wrong), 0.75 (an edge: bin 5, right), 0.87 (bin 7), 0.92 (bin 8)
+    and 1.0 (wrong, the top edge: bin 9), each alone in its bin: ECE = (0.72 + 0.25 + 0.13 + 0.08
+    + 1) / 5. Binning 0.75 below its edge, shifting a bin, merging the last two or dropping the top
+    edge each changes it."""
+    y = np.array([1, 1, 0, 1, 1])
+    p = np.array([0.75, 0.28, 1.0, 0.87, 0.92])
+    assert ece(y, p) == pytest.approx(2.18 / 5)
+
+
+def test_edges_of_small_inputs():
+    fpr, tpr = roc_points(np.array([], bool), np.array([]))
+    assert fpr.tolist() == [0.0] and tpr.tolist() == [0.0]
+    one = risk_coverage(np.array([1]), np.array([0.3]))
+    assert one["coverage"].tolist() == [1.0] and one["risk"].tolist() == [1.0]
+    assert one["aurc"] == 1.0
+    # _divide broadcasts a scalar operand either way
+    assert _divide(np.array([1.0, 2.0]), np.array(2.0)).tolist() == [0.5, 1.0]
+    assert _divide(np.array(2.0), np.array([0.0, 4.0])).tolist() == [0.0, 0.5]
+
+
+def test_f1_and_samples_prf_read_float_labels_as_bool():
+    """Column F1: (2 x 1) / (2 + 1) twice; per image (P, R, F1): (1/2, 1, 2/3), (1, 1/2, 2/3)."""
+    y = np.array([[1.0, 0.0], [1.0, 1.0]])
+    yhat = np.array([[1.0, 1.0], [0.0, 1.0]])
+    np.testing.assert_allclose(f1_per_label(y, yhat), [2 / 3, 2 / 3])
+    assert samples_prf(y, yhat) == pytest.approx((0.75, 0.75, 2 / 3))
