@@ -62,7 +62,7 @@ def _empty_note(ax, text: str = "no data") -> None:
     ax.set_yticks([])
 
 
-def label_distribution(counts: pd.DataFrame, path: str | Path, title: str = "",
+def label_distribution_chart(counts: pd.DataFrame, path: str | Path, title: str = "",
                        tick_labels: Sequence[str] | None = None) -> Path:
     """Grouped bars: the fraction of images with each label positive, one bar per split.
 

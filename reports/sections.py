@@ -198,7 +198,7 @@ def section_labels(inp: ReportInputs, page: Page, cfg: ReportConfig) -> Section:
         why = "the split tables have no actions/reasons columns"
         return Section("labels", "Label distributions", absent(why), why)
     frac = counts / pd.Series(sizes).replace(0, np.nan)
-    png = figures.label_distribution(frac.fillna(0.0), page.fig_path("label_distribution.png"),
+    png = figures.label_distribution_chart(frac.fillna(0.0), page.fig_path("label_distribution.png"),
                                      tick_labels=inp.label_map.names)
     tab = counts.copy()
     sizes_txt = ", ".join(f"{s} {n}" for s, n in sizes.items())
