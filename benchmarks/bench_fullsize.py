@@ -21,10 +21,17 @@ cProfile and prints its top functions, to say where a stage's time goes.
 ``--user-view`` only times ``report``, ``export`` and every canned ``query`` on a full-size
 audit (22,924 images, 573,100 label rows) made from synthetic evidence, in seconds.
 
+``--variants N`` only times the audit's augmentation search on N synthetic 1280x720 images with
+the README's CPU model (random init: the time does not depend on the weights): its scorer, which
+makes every grid variant from the image resized to the model's input, against the same grid
+applied to the decoded 1280x720 image before the resize (:func:`full_image_variant_scores`),
+alternating in one run; it prints both, their ratio and how far the two paths' u differ.
+
 Linux only (/proc). Example:
     nice -n 10 python benchmarks/bench_fullsize.py --scale 0.05 --work /tmp/full05
     nice -n 10 python benchmarks/bench_fullsize.py --scale 1 --work /tmp/full --json full.json
     python benchmarks/bench_fullsize.py --user-view --work /tmp/uv
+    nice -n 10 python benchmarks/bench_fullsize.py --variants 128 --work /tmp/var
 """
 
 from __future__ import annotations
@@ -279,6 +286,93 @@ def user_view(work: Path, log) -> list[dict]:
     return rows
 
 
+# ----------------------------------------------------------------------------- variants
+
+
+def full_image_variant_scores(scorer, rows: list[int], variants) -> np.ndarray:
+    """What ``scorer`` (an audit ``ModelVariantScorer``) computes, with each variant made from
+    the decoded original image before the model's resize (boxes in the original's pixels,
+    mirrored across its width): the reference the scorer's resize-first path is timed and
+    checked against. ``(len(rows), len(variants))`` u_score."""
+    from bddoia_tools.pipelines import data as D
+    from bddoia_tools.pipelines import predict as P
+
+    out = np.zeros((len(rows), len(variants)))
+    imgs = [D.read_image(scorer.image_paths[r]) for r in rows]
+    for k, v in enumerate(variants):
+        vi = [D.apply_transform(img, v.transform, dict(v.params)) for img in imgs]
+        vb = [D.flip_boxes(scorer.boxes[r], img.shape[1]) if v.transform == "hflip"
+              else scorer.boxes[r] for r, img in zip(rows, imgs, strict=True)]
+        alpha, beta, _ = P.predict_images(scorer.model, scorer.model_config, vi, vb,
+                                          device=scorer.device)
+        out[:, k] = (2.0 / (alpha + beta))[:, scorer.scope_idx].mean(axis=1)
+    return out
+
+
+def variant_speed(work: Path, n: int, log, repeats: int = 3, batch: int = 32) -> dict:
+    """Time the augmentation search's scorer against :func:`full_image_variant_scores` on ``n``
+    synthetic 1280x720 images (``bddoia synth --fast``), ``repeats`` alternating passes of each
+    over every image in batches of ``batch`` rows (the search's default)."""
+    import pandas as pd
+    import torch
+
+    from bddoia_tools.model.config import ModelConfig
+    from bddoia_tools.model.registry import create_model
+    from bddoia_tools.pipelines.audit import DEFAULT_GRID
+    from bddoia_tools.pipelines.audit.scorer import ModelVariantScorer
+
+    root = work / "variants_synth"
+    if not (root / "boxes.parquet").is_file():
+        subprocess.run([sys.executable, "-m", "bddoia_tools", "-q", "synth", str(root), "--n",
+                        str(n), "--size", "1280x720", "--fast", "--force"], check=True)
+    bx = pd.read_parquet(root / "boxes.parquet")
+    by_name = {f: g[["x1", "y1", "x2", "y2"]].to_numpy(np.float32)
+               for f, g in bx.groupby("file_name")}
+    paths = sorted((root / "data").glob("*.jpg"))[:n]
+    boxes = [by_name.get(p.name, np.zeros((0, 4), np.float32)) for p in paths]
+    torch.manual_seed(0)
+    mcfg = ModelConfig(name="tiny", image_size=(320, 184))  # the README's CPU model
+    scorer = ModelVariantScorer(create_model(mcfg).eval(), {"model": mcfg}, paths, boxes, "all")
+    batches = [list(range(i, min(i + batch, len(paths)))) for i in range(0, len(paths), batch)]
+    times: dict[str, list[float]] = {"resize first": [], "original": []}
+    cpu: dict[str, list[float]] = {"resize first": [], "original": []}  # this process, all threads
+    scores: dict[str, np.ndarray] = {}
+    paths_fn = {"resize first": scorer,
+                "original": lambda rows, grid: full_image_variant_scores(scorer, rows, grid)}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for name, fn in paths_fn.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                scores[name] = np.concatenate([fn(b, DEFAULT_GRID) for b in batches])
+                times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
+    new, old = scores["resize first"], scores["original"]
+    noise = [k for k, v in enumerate(DEFAULT_GRID) if v.transform == "noise"]
+    same = [k for k in range(len(DEFAULT_GRID)) if k not in noise]
+    res = {"images": len(paths), "variants": len(DEFAULT_GRID), "repeats": repeats,
+           "torch_threads": torch.get_num_threads(),
+           "original_s": [round(t, 2) for t in times["original"]],
+           "resize_first_s": [round(t, 2) for t in times["resize first"]],
+           "original_cpu_s": [round(t, 2) for t in cpu["original"]],
+           "resize_first_cpu_s": [round(t, 2) for t in cpu["resize first"]],
+           "ratio_median": round(float(np.median(times["original"]))
+                                 / float(np.median(times["resize first"])), 2),
+           "cpu_ratio_median": round(float(np.median(cpu["original"]))
+                                     / float(np.median(cpu["resize first"])), 2),
+           "max_abs_du_same_pixels": float(np.abs(new - old)[:, same].max()),
+           "max_abs_du_noise": float(np.abs(new - old)[:, noise].max()) if noise else None,
+           "u_spread_median": float(np.median(old.max(axis=1) - old.min(axis=1))),
+           "chosen_same": int((new.argmax(axis=1) == old.argmax(axis=1)).sum())}
+    for name in times:
+        med = float(np.median(times[name]))
+        cmed = float(np.median(cpu[name]))
+        log(f"{name:13s} wall {med:7.2f} s, CPU {cmed:7.2f} s (medians of {repeats}): "
+            f"{1000 * cmed / len(paths):6.1f} ms CPU per image ({len(DEFAULT_GRID)} variants)")
+    log(f"ratio (original / resize first): wall {res['ratio_median']:.2f}x, CPU "
+        f"{res['cpu_ratio_median']:.2f}x; " + json.dumps(res))
+    return res
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -290,12 +384,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=None,
                     help="train epochs (default: train's own default, as the README runs it)")
     ap.add_argument("--workers", type=int, default=0, help="synth/clean workers (0 = all)")
+    ap.add_argument("--freeze-backbone", action="store_true",
+                    help="train with --freeze-backbone (the tiny CNN frozen, its features "
+                    "cached once: the README's faster laptop recipe)")
     ap.add_argument("--profile", choices=RECIPE, action="append", default=[],
                     help="run this stage under cProfile and print where its time goes")
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--user-view", action="store_true",
                     help="only time report, export and every canned query on a full-size audit "
                     "made from synthetic evidence (no images, no training)")
+    ap.add_argument("--variants", type=int, metavar="N", default=0,
+                    help="only time the augmentation search's variant scoring on N synthetic "
+                    "1280x720 images, resize-first against the original-size transforms")
     a = ap.parse_args(argv)
     if not 0 < a.scale <= 1:
         ap.error("--scale must be in (0, 1]")
@@ -310,6 +410,11 @@ def main(argv: list[str] | None = None) -> int:
         logf.write(msg + "\n")
         logf.flush()
 
+    if a.variants:
+        res = variant_speed(w, a.variants, log)
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1))
+        return 0
     if a.user_view:
         rows = user_view(w, log)
         log(f"\n{'command (full-size audit)':34s} {'wall s':>8s} {'CPU s':>8s} "
@@ -325,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
              "--image-size", "320x184", "--force"]
     if a.epochs:
         train += ["--epochs", str(a.epochs)]
+    if a.freeze_backbone:
+        train += ["--freeze-backbone"]
     stages = [
         ("clean", ["clean", str(root), "--out", str(out), "--workers", str(a.workers),
                    "--force"], out),

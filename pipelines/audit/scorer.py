@@ -100,6 +100,12 @@ class ModelVariantScorer:
 
     Each row's object boxes are the proposals the model used for the original image (the
     predictions' ``boxes``, scaled back to the image's own pixels), mirrored for the flip.
+
+    Each image is decoded and resized to the model's input once per batch, its boxes scaled with
+    it, and every grid variant is made from that resized image: the pixels training applies the
+    chosen variant to (``pipelines.data.materialise`` transforms the decoded, resized image),
+    so each transform costs the model's input size, not the original's (docs/BENCHMARKS.md,
+    Full size).
     """
 
     def __init__(self, model: Any, model_config: Any, image_paths: Sequence[Path],
@@ -117,17 +123,29 @@ class ModelVariantScorer:
         return cls(model, model_config, paths, prediction_boxes(pred, df), config.rules.scope,
                    config.device)
 
+    def model_inputs(self, rows: Sequence[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The rows' images resized to the model's input ``(H, W, 3)`` BGR uint8 and their
+        boxes ``(k, 4)`` in those pixels."""
+        from bddoia_tools.pipelines import data as D  # lazy: cv2
+
+        size = tuple(self.model_config["model"].image_size)  # (W, H)
+        imgs, bxs = [], []
+        for r in rows:
+            img = D.read_image(self.image_paths[r])
+            imgs.append(D.resize(img, size))
+            bxs.append(scale_boxes(self.boxes[r], (img.shape[1], img.shape[0]), size))
+        return imgs, bxs
+
     def __call__(self, rows: Sequence[int], variants: Sequence[Variant]) -> np.ndarray:
         from bddoia_tools.pipelines import data as D  # lazy: torch
         from bddoia_tools.pipelines import predict as P
 
         out = np.zeros((len(rows), len(variants)))
-        imgs = [D.read_image(self.image_paths[r]) for r in rows]
-        bxs = [self.boxes[r] for r in rows]
+        imgs, bxs = self.model_inputs(rows)
+        width = float(self.model_config["model"].image_size[0])
         for k, v in enumerate(variants):
             vi = [D.apply_transform(img, v.transform, dict(v.params)) for img in imgs]
-            vb = [D.flip_boxes(b, img.shape[1]) if v.transform == "hflip" else b
-                  for img, b in zip(imgs, bxs, strict=True)]
+            vb = [D.flip_boxes(b, width) if v.transform == "hflip" else b for b in bxs]
             alpha, beta, _ = P.predict_images(self.model, self.model_config, vi, vb,
                                               device=self.device)
             if alpha is None:
@@ -137,6 +155,15 @@ class ModelVariantScorer:
             # within the reasons, so the scope mean is the same before and after remapping.
             out[:, k] = u[:, self.scope_idx].mean(axis=1)
         return out
+
+
+def scale_boxes(boxes: np.ndarray, from_size: tuple[int, int],
+                to_size: tuple[int, int]) -> np.ndarray:
+    """``(k, 4)`` x1, y1, x2, y2 boxes of an image of ``from_size = (W, H)`` in the pixels of
+    the same image resized to ``to_size``."""
+    (w0, h0), (w, h) = from_size, to_size
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    return b * np.array([w / w0, h / h0, w / w0, h / h0], np.float32)
 
 
 def prediction_boxes(pred: Any, df: Any) -> list[np.ndarray]:
