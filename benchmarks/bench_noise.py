@@ -17,13 +17,22 @@ Two stages, so that every choice is fixed before the reported seeds are scored:
    0.2, 0.5) on the same probabilities. AUPRC, precision@k and recall@k per noise kind, paired
    bootstrap intervals against the best cleanlab aggregator on the reported seeds, the error
    of ``estimated_label_errors``, the kind-separation AUROCs and whether the rules were learned.
+3. **fit --folds K / score --folds K** (cleanlab's documented configuration scores out-of-sample
+   probabilities): ``bddoia audit --folds K`` on each fit's checkpoint (the library's
+   ``run_audit`` with the CLI's fold trainer: the audit's group-aware folds, K whole trainings of
+   the main run's recipe), its out-of-fold train evidence stored per fit and checked out of fold;
+   then the same tables on it (the fused score with the shipped coefficients, every cleanlab
+   aggregator on the out-of-fold p) beside in-sample, paired over the same images, and the fold
+   trainings' wall time against the main run's.
 
 Run (tuning seeds first, reported seeds after; ``--fit-fusion`` prints the coefficients):
 
     python benchmarks/bench_noise.py fit --noise annotator --seeds 1000,1001 --work W
     python benchmarks/bench_noise.py fit-fusion --work W --seeds 1000,1001
     python benchmarks/bench_noise.py fit --noise annotator --seeds 0,1,2,3,4 --work W
-    python benchmarks/bench_noise.py score --work W --seeds 0,1,2,3,4 [--json OUT.json]
+    python benchmarks/bench_noise.py score --work W --seeds 0,1,2,3,4 [--out OUT.md]
+    python benchmarks/bench_noise.py fit --folds 3 --noise annotator --seeds 0,1,2 --work W
+    python benchmarks/bench_noise.py score --folds 3 --work W --seeds 0,1,2 [--out OUT.md]
 """
 
 from __future__ import annotations
@@ -268,6 +277,148 @@ def fit_main(args) -> None:
                   flush=True)
 
 
+# ----------------------------------------------------------------------------- fit --folds
+def folds_path(work: Path, noise: str, seed: int, k: int) -> Path:
+    """The pickle of one fit's out-of-fold evidence (``K`` folds), beside the fit's own."""
+    return work / "fits" / f"{noise}-{seed}-folds{k}.pkl"
+
+
+def oof_evidence(names: np.ndarray, label_scores, codes) -> dict:
+    """The out-of-fold train evidence of an audit's ``label_scores``, rows in ``names`` order.
+
+    Args:
+        names: ``(N,)`` the fit's train file names.
+        label_scores: the audit's ``label_scores`` rows (a DataFrame: split, file_name, label,
+            alpha, beta, fold).
+        codes: the label codes, in column order.
+
+    Returns:
+        ``{"alpha", "beta"}`` ``(N, 25)`` and ``"fold"`` ``(N,)`` int16.
+
+    Raises:
+        ValueError: a train image or label is missing, or a row has no fold (scored in-sample).
+    """
+    tr = label_scores[label_scores["split"] == "train"]
+    col = {c: j for j, c in enumerate(codes)}
+    pos = {str(f): i for i, f in enumerate(names)}
+    n = len(names)
+    alpha = np.full((n, len(codes)), np.nan)
+    beta = np.full_like(alpha, np.nan)
+    fold = np.full((n, len(codes)), -1, np.int64)
+    i = np.array([pos.get(str(f), -1) for f in tr["file_name"]])
+    j = np.array([col.get(str(c), -1) for c in tr["label"]])
+    ok = (i >= 0) & (j >= 0)
+    alpha[i[ok], j[ok]] = tr["alpha"].to_numpy(float)[ok]
+    beta[i[ok], j[ok]] = tr["beta"].to_numpy(float)[ok]
+    fold[i[ok], j[ok]] = tr["fold"].fillna(-1).to_numpy(np.int64)[ok]
+    if not (np.isfinite(alpha).all() and np.isfinite(beta).all()):
+        miss = int((~np.isfinite(alpha).all(axis=1)).sum())
+        raise ValueError(f"the audit's label_scores lack {miss} of {n} train images (or labels)")
+    if (fold < 0).any() or (fold != fold[:, :1]).any():
+        raise ValueError("some train rows were scored in-sample or by two folds")
+    return {"alpha": alpha, "beta": beta, "fold": fold[:, 0].astype(np.int16)}
+
+
+def check_scored_out_of_fold(names: np.ndarray, fold: np.ndarray,
+                             trained: dict[int, set[str]]) -> None:
+    """Raise ``ValueError`` unless every row was scored by a fold model that never trained on it
+    and every fold model trained on all rows of the other folds."""
+    names = np.array([str(f) for f in names], dtype=object)
+    fold = np.asarray(fold)
+    for f in np.unique(fold):
+        seen = trained.get(int(f))
+        if seen is None:
+            raise ValueError(f"fold {int(f)} scored rows but no training of it was recorded")
+        leak = [x for x in names[fold == f] if x in seen]
+        if leak:
+            raise ValueError(f"fold {int(f)} model trained on {len(leak)} of the rows it "
+                             f"scored (e.g. {leak[0]})")
+        missing = [x for x in names[fold != f] if x not in seen]
+        if missing:
+            raise ValueError(f"fold {int(f)} model did not train on {len(missing)} rows of the "
+                             f"other folds (e.g. {missing[0]})")
+
+
+def fit_folds_dataset(fit: dict, root: Path, k: int) -> dict:
+    """``bddoia audit --folds K`` on the fit's checkpoint (the library's run_audit with the CLI's
+    fold trainer) and its out-of-fold train evidence, checked out of fold.
+
+    The audit's fold path with a trainable backbone keeps only the fold models' Beta evidence of
+    the held-out rows: no penultimate features (no neighbours' view) and no training dynamics,
+    so this stores alpha/beta, the fold of each row, the files each fold model trained on, the
+    audit's own review_score and estimate, and the wall time of each fold training.
+    """
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    from bddoia_tools.pipelines.audit import AuditConfig, run_audit
+    from bddoia_tools.pipelines.train import fold_run
+
+    trained: dict[int, set[str]] = {}
+    seconds: dict[int, float] = {}
+
+    def timed_fold_run(train_config: dict) -> str:
+        f = int(Path(train_config["out"]).parent.name.split("-")[-1])  # .../fold-F/run
+        t0 = time.perf_counter()
+        best = fold_run(train_config)
+        seconds[f] = time.perf_counter() - t0
+        used = pq.read_table(Path(train_config["splits_dir"]) / "train.parquet",
+                             columns=["file_name"]).column("file_name").to_pylist()
+        trained[f] = {str(x) for x in used}
+        return best
+
+    out = root / f"audit-folds{k}"
+    config = AuditConfig(checkpoint=root / "run" / "best.pt", splits_dir=root / "out" / "splits",
+                         out=out, splits=("train", "val"), augment=False, folds=k, force=True)
+    t0 = time.perf_counter()
+    res = run_audit(config, say=lambda line: print(line, flush=True), train_run=timed_fold_run)
+    seconds_audit = time.perf_counter() - t0
+    ls = pd.concat([pd.read_parquet(f) for f in sorted((out / "label_scores").glob("*.parquet"))])
+    names = fit["train"]["names"]
+    ev = oof_evidence(names, ls, DEFAULT_LABEL_MAP.codes)
+    check_scored_out_of_fold(names, ev["fold"], trained)
+    img = pd.concat([pd.read_parquet(f) for f in sorted((out / "image_scores").glob("*.parquet"))])
+    img = img[img["split"] == "train"].set_index("file_name")
+    rw = pd.concat([pd.read_parquet(f) for f in sorted((out / "reweighting").glob("*.parquet"))])
+    rw = rw.set_index("file_name")
+    key = [str(f) for f in names]
+    return {**ev, "names": names, "k": k, "trained": trained,
+            "seconds_folds": [seconds[f] for f in sorted(seconds)],
+            "seconds_audit": seconds_audit, "seconds_main": fit["seconds_train"],
+            "audit_review_score": img.loc[key, "review_score"].to_numpy(float),
+            "audit_flag": img.loc[key, "confident_disagreement"].to_numpy(bool),
+            "audit_weight": rw.loc[key, "weight"].to_numpy(float),
+            "audit_estimate": dict(res.estimated_label_errors),
+            "notices": list(res.notices)}
+
+
+def fit_folds_main(args) -> None:
+    """``fit --folds K``: the out-of-fold evidence of every existing fit (skips existing)."""
+    work = Path(args.work)
+    for noise in args.noise.split(","):
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            dest = folds_path(work, noise, seed, args.folds)
+            src = work / "fits" / f"{noise}-{seed}.pkl"
+            if dest.is_file():
+                print(f"{dest} exists, skipped", flush=True)
+                continue
+            if not src.is_file():
+                print(f"{src} missing: run `fit` for {noise} seed {seed} first", flush=True)
+                continue
+            fit = pickle.loads(src.read_bytes())
+            oof = fit_folds_dataset(fit, work / f"{noise}-{seed}", args.folds)
+            oof.update(noise=noise, seed=seed)
+            tmp = dest.with_suffix(".tmp")
+            tmp.write_bytes(pickle.dumps(oof))
+            tmp.replace(dest)
+            sf = oof["seconds_folds"]
+            print(f"{noise} seed {seed} --folds {args.folds}: fold trainings "
+                  + ", ".join(f"{s:.0f}" for s in sf) + f" s (sum {sum(sf):.0f} s = "
+                  f"{sum(sf) / oof['seconds_main']:.2f}x the main run's {oof['seconds_main']:.0f}"
+                  f" s); whole audit {oof['seconds_audit']:.0f} s; estimate "
+                  f"{oof['audit_estimate']}", flush=True)
+
+
 # ----------------------------------------------------------------------------- evidence
 def load_fits(work: Path, noise: str, seeds: list[int]) -> list[dict]:
     out = []
@@ -462,9 +613,190 @@ def seed_facts(f: dict, a: dict, t: dict) -> dict:
     }
 
 
+def evaluate(fits: list[dict], audits: list[dict], boot: int,
+             extra_methods: list[dict[str, np.ndarray]] | None = None) -> dict:
+    """Every method's AUPRC, precision@k, recall@k (overall and per noise kind) on each fit, the
+    best cleanlab aggregator (highest mean AUPRC over the fits), paired bootstrap intervals of
+    ours against it, and each seed's facts (:func:`seed_facts`).
+
+    Args:
+        fits, audits: one :func:`audit_of` per fit.
+        boot: bootstrap resamples.
+        extra_methods: per fit, more scores to rank by (named ``ours: ...`` to be bootstrapped).
+    """
+    per: dict[str, list] = {}
+    scores_by: dict[str, list] = {}
+    extra: list[dict] = []
+    for i, (f, a) in enumerate(zip(fits, audits, strict=True)):
+        t = truth_of(f)
+        pos = t["error"]
+        k = int(pos.sum())
+        ms = method_scores(f, a, f["seed"])
+        if extra_methods is not None:
+            ms.update(extra_methods[i])
+        for name, sc in ms.items():
+            pk, rk = at_k(sc, pos, k)
+            kinds = {kd: at_k(sc, pos & (t["kind"] == kd), k)[1]
+                     for kd in sorted(set(t["kind"][pos]))}
+            per.setdefault(name, []).append((average_precision(sc, pos), pk, rk, kinds))
+            scores_by.setdefault(name, []).append((sc, pos))
+        extra.append(seed_facts(f, a, t))
+    cl = [m for m in per if m.startswith("cleanlab")]
+    best_cl = max(cl, key=lambda m: np.mean([v[0] for v in per[m]]))
+    boots = {ours: paired_bootstrap(pairs_of(scores_by, ours, best_cl), boot)
+             for ours in per if ours.startswith("ours")}
+    return {"per": per, "scores_by": scores_by, "best_cleanlab": best_cl, "boot": boots,
+            "extra": extra}
+
+
+def pairs_of(scores_by: dict, a: str, b: str, scores_b: dict | None = None) -> list:
+    """``(score a, score b, planted)`` per fit, for :func:`paired_bootstrap`; method ``b`` from
+    ``scores_b`` when given (another setting over the same rows)."""
+    other = scores_by if scores_b is None else scores_b
+    out = []
+    for (sa, pa), (sb, pb) in zip(scores_by[a], other[b], strict=True):
+        if not np.array_equal(pa, pb):
+            raise ValueError("paired methods must rank the same rows with the same truth")
+        out.append((sa, sb, pa))
+    return out
+
+
+def report_tables(r: dict, say) -> None:
+    """The method table, recall per noise kind, per-seed facts and the estimate's error."""
+    per, best_cl, boots, extra = r["per"], r["best_cleanlab"], r["boot"], r["extra"]
+    say("| method | AUPRC | precision@k | recall@k | Δ AUPRC vs best cleanlab [95 % paired "
+        "bootstrap] |")
+    say("|---|---|---|---|---|")
+    for m in sorted(per, key=lambda m: -np.mean([v[0] for v in per[m]])):
+        v = np.array([x[:3] for x in per[m]], dtype=float)
+        sd = v.std(axis=0, ddof=1) if len(v) > 1 else np.zeros(3)
+        b = boots.get(m)
+        bt = f"{b[0]:+.3f} [{b[1]:+.3f}, {b[2]:+.3f}]" if b else \
+            ("(best cleanlab)" if m == best_cl else "")
+        say(f"| {m} | {v[:, 0].mean():.3f} ± {sd[0]:.3f} | {v[:, 1].mean():.3f} ± "
+            f"{sd[1]:.3f} | {v[:, 2].mean():.3f} | {bt} |")
+    kinds = sorted({kd for x in per["ours: fused review_score"] for kd in x[3]})
+    say("\nrecall@k per noise kind (k = planted images; mean over seeds):\n")
+    say("| method | " + " | ".join(kinds) + " |")
+    say("|---|" + "---|" * len(kinds))
+    for m in ("ours: fused review_score", best_cl, "random"):
+        say(f"| {m} | " + " | ".join(
+            f"{np.nanmean([x[3].get(kd, np.nan) for x in per[m]]):.3f}" for kd in kinds)
+            + " |")
+    say("\nper seed:\n")
+    keys = list(extra[0])
+    say("| " + " | ".join(keys) + " |")
+    say("|" + "---|" * len(keys))
+    for e in extra:
+        say("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v)
+                              for v in e.values()) + " |")
+    est_err = [(e["estimate_train"] - e["planted"]) / e["planted"] for e in extra]
+    say(f"\nestimate error on train (estimate − planted)/planted: mean "
+        f"{np.mean(est_err):+.3f}, per seed " + ", ".join(f"{v:+.3f}" for v in est_err))
+    flagged = sum(e["flagged"] for e in extra)
+    hit = sum(e["flagged_planted"] for e in extra)
+    planted = sum(e["planted"] for e in extra)
+    say(f"flag `likely_mislabeled` over the seeds: precision {hit / max(flagged, 1):.3f} "
+        f"({hit} of {flagged}), recall {hit / max(planted, 1):.3f}; mean RW weight of planted "
+        f"errors {np.mean([e['weight_planted'] for e in extra]):.3f}, of clean rows "
+        f"{np.mean([e['weight_clean'] for e in extra]):.3f}")
+
+
+# ----------------------------------------------------------------------------- score --folds
+#: the out-of-fold fused score with the main run's neighbours' view and dynamics kept (a
+#: diagnostic of what the audit's fold path leaves out, not what ``bddoia audit --folds`` does)
+HYBRID = "ours: fused, out-of-fold p + main-run neighbours and dynamics"
+#: the review_score that ``bddoia audit --folds K`` itself wrote (its rules also include the
+#: clean report's)
+WRITTEN = "ours: review_score as written by the audit"
+
+
+def oof_fit(fit: dict, oof: dict, *, main_run_views: bool = False) -> dict:
+    """The fit with its train evidence replaced by the out-of-fold evidence.
+
+    As the audit's fold path holds it (default): the fold models' Beta evidence only, without
+    penultimate features or training dynamics; with ``main_run_views`` the main run's features
+    and dynamics stay beside the out-of-fold evidence.
+
+    Raises:
+        ValueError: the out-of-fold rows are not the fit's train rows.
+    """
+    if [str(f) for f in oof["names"]] != [str(f) for f in fit["train"]["names"]]:
+        raise ValueError(f"{fit['noise']} seed {fit['seed']}: out-of-fold rows differ from the "
+                         "fit's train rows")
+    train = {**fit["train"], "alpha": oof["alpha"], "beta": oof["beta"]}
+    out = {**fit, "train": train}
+    if not main_run_views:
+        train["features"] = None
+        out["dynamics"] = None
+    return out
+
+
+def load_folds(work: Path, noise: str, seeds: list[int], k: int) -> dict[int, dict]:
+    """The out-of-fold pickles of ``fit --folds K`` that exist, by seed."""
+    out = {}
+    for seed in seeds:
+        f = folds_path(work, noise, seed, k)
+        if f.is_file():
+            out[seed] = pickle.loads(f.read_bytes())
+    return out
+
+
+def _ci(b: tuple[float, float, float]) -> str:
+    return f"{b[0]:+.3f} [{b[1]:+.3f}, {b[2]:+.3f}]"
+
+
+def compare_settings(ins: dict, oof: dict, boot: int, say) -> dict:
+    """In-sample against out-of-fold for the fused score and cleanlab's best aggregator (each
+    setting's own best), paired over the same rows; returns the intervals."""
+    fused = "ours: fused review_score"
+    cl_in, cl_oof = ins["best_cleanlab"], oof["best_cleanlab"]
+    pairs = {
+        "fused: out of fold − in-sample": pairs_of(oof["scores_by"], fused, fused,
+                                                   ins["scores_by"]),
+        "best cleanlab: out of fold − in-sample": pairs_of(oof["scores_by"], cl_oof, cl_in,
+                                                           ins["scores_by"]),
+        "fused out of fold − best cleanlab out of fold": pairs_of(oof["scores_by"], fused,
+                                                                 cl_oof),
+        "fused in-sample (the default audit) − best cleanlab out of fold (cleanlab's "
+        "documented configuration)": pairs_of(ins["scores_by"], fused, cl_oof,
+                                              oof["scores_by"]),
+        "fused in-sample − best cleanlab in-sample": pairs_of(ins["scores_by"], fused, cl_in),
+    }
+    res = {name: paired_bootstrap(p, boot) for name, p in pairs.items()}
+
+    def row(r: dict, m: str) -> str:
+        v = np.array([x[:2] for x in r["per"][m]], float)
+        return f"{v[:, 0].mean():.3f} ± {v[:, 0].std(ddof=1) if len(v) > 1 else 0:.3f} | " \
+               f"{v[:, 1].mean():.3f}"
+
+    say("| method | in-sample AUPRC | in-sample precision@k | out-of-fold AUPRC | "
+        "out-of-fold precision@k |")
+    say("|---|---|---|---|---|")
+    say(f"| fused review_score | {row(ins, fused)} | {row(oof, fused)} |")
+    say(f"| best cleanlab (in-sample: {cl_in}; out of fold: {cl_oof}) | {row(ins, cl_in)} "
+        f"| {row(oof, cl_oof)} |")
+    say("\n| paired difference | Δ AUPRC [95 % paired bootstrap] |")
+    say("|---|---|")
+    for name, b in res.items():
+        say(f"| {name} | {_ci(b)} |")
+    return res
+
+
+def cost_line(folds: list[dict]) -> str:
+    """The K fold trainings' wall time against the main run's training, per seed and mean."""
+    ratio = [sum(o["seconds_folds"]) / o["seconds_main"] for o in folds]
+    return ("wall time of the K fold trainings / the main run's training: mean "
+            f"{np.mean(ratio):.2f}x, per seed " + ", ".join(
+                f"{sum(o['seconds_folds']):.0f}/{o['seconds_main']:.0f} s" for o in folds)
+            + "; the whole `audit --folds` per seed " + ", ".join(
+                f"{o['seconds_audit']:.0f} s" for o in folds))
+
+
 def score_main(args) -> dict:
     seeds = [int(s) for s in args.seeds.split(",")]
     work = Path(args.work)
+    k = getattr(args, "folds", 0) or 0
     res: dict = {"seeds": seeds, "noises": {}}
     lines: list[str] = []
 
@@ -474,65 +806,43 @@ def score_main(args) -> dict:
 
     for noise in args.noise.split(","):
         fits = load_fits(work, noise, seeds)
+        folds = load_folds(work, noise, [f["seed"] for f in fits], k) if k else {}
+        if k:  # the same seeds in both settings
+            fits = [f for f in fits if f["seed"] in folds]
         if not fits:
             continue
-        per: dict[str, list] = {}
-        scores_by: dict[str, list] = {}
-        extra: list[dict] = []
-        for f in fits:
-            a = audit_of(f)
-            t = truth_of(f)
-            pos = t["error"]
-            k = int(pos.sum())
-            ms = method_scores(f, a, f["seed"])
-            for name, sc in ms.items():
-                pk, rk = at_k(sc, pos, k)
-                kinds = {kd: at_k(sc, pos & (t["kind"] == kd), k)[1]
-                         for kd in sorted(set(t["kind"][pos]))}
-                per.setdefault(name, []).append((average_precision(sc, pos), pk, rk, kinds))
-                scores_by.setdefault(name, []).append((sc, pos))
-            extra.append(seed_facts(f, a, t))
-        cl = [m for m in per if m.startswith("cleanlab")]
-        best_cl = max(cl, key=lambda m: np.mean([v[0] for v in per[m]]))
-        boots = {}
-        for ours in [m for m in per if m.startswith("ours")]:
-            pairs = [(x[0], y_[0], x[1]) for x, y_ in
-                     zip(scores_by[ours], scores_by[best_cl], strict=True)]
-            boots[ours] = paired_bootstrap(pairs, args.boot)
-        res["noises"][noise] = {"per": per, "best_cleanlab": best_cl, "boot": boots,
-                                "extra": extra}
-        say(f"\n### {noise} noise: seeds {[f['seed'] for f in fits]} (mean ± sd over seeds)\n")
-        say("| method | AUPRC | precision@k | recall@k | Δ AUPRC vs best cleanlab [95 % paired "
-            "bootstrap] |")
-        say("|---|---|---|---|---|")
-        for m in sorted(per, key=lambda m: -np.mean([v[0] for v in per[m]])):
-            v = np.array([x[:3] for x in per[m]], dtype=float)
-            sd = v.std(axis=0, ddof=1) if len(v) > 1 else np.zeros(3)
-            b = boots.get(m)
-            bt = f"{b[0]:+.3f} [{b[1]:+.3f}, {b[2]:+.3f}]" if b else \
-                ("(best cleanlab)" if m == best_cl else "")
-            say(f"| {m} | {v[:, 0].mean():.3f} ± {sd[0]:.3f} | {v[:, 1].mean():.3f} ± "
-                f"{sd[1]:.3f} | {v[:, 2].mean():.3f} | {bt} |")
-        kinds = sorted({kd for x in per["ours: fused review_score"] for kd in x[3]})
-        say("\nrecall@k per noise kind (k = planted images; mean over seeds):\n")
-        say("| method | " + " | ".join(kinds) + " |")
-        say("|---|" + "---|" * len(kinds))
-        for m in ("ours: fused review_score", best_cl, "random"):
-            say(f"| {m} | " + " | ".join(
-                f"{np.nanmean([x[3].get(kd, np.nan) for x in per[m]]):.3f}" for kd in kinds)
-                + " |")
-        say("\nper seed:\n")
-        keys = list(extra[0])
-        say("| " + " | ".join(keys) + " |")
-        say("|" + "---|" * len(keys))
-        for e in extra:
-            say("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v)
-                                  for v in e.values()) + " |")
-        est_err = [(e["estimate_train"] - e["planted"]) / e["planted"] for e in extra]
-        say(f"\nestimate error on train (estimate − planted)/planted: mean "
-            f"{np.mean(est_err):+.3f}, per seed " + ", ".join(f"{v:+.3f}" for v in est_err))
+        audits = [audit_of(f) for f in fits]
+        r = evaluate(fits, audits, args.boot)
+        res["noises"][noise] = r
+        say(f"\n### {noise} noise, in-sample: seeds {[f['seed'] for f in fits]} (mean ± sd over "
+            "seeds)\n")
+        report_tables(r, say)
+        if not k:
+            continue
+        oofs = [folds[f["seed"]] for f in fits]
+        o_fits = [oof_fit(f, o) for f, o in zip(fits, oofs, strict=True)]
+        o_audits = [audit_of(f) for f in o_fits]
+        extra = [{HYBRID: audit_of(oof_fit(f, o, main_run_views=True))["fused"]["train"].score,
+                  WRITTEN: o["audit_review_score"]} for f, o in zip(fits, oofs, strict=True)]
+        ro = evaluate(o_fits, o_audits, args.boot, extra)
+        say(f"\n### {noise} noise, out of fold (`--folds {k}`): seeds "
+            f"{[f['seed'] for f in fits]} (mean ± sd over seeds)\n")
+        report_tables(ro, say)
+        gap = [float(np.max(np.abs(a["fused"]["train"].score - o["audit_review_score"])))
+               for a, o in zip(o_audits, oofs, strict=True)]
+        say("\nthe benchmark's out-of-fold fused score against the audit's written "
+            "review_score: max |difference| per seed " + ", ".join(f"{g:.3g}" for g in gap))
+        say("audit --folds estimate (train) per seed: " + ", ".join(
+            f"{o['audit_estimate'].get('train')} (planted {e['planted']})"
+            for o, e in zip(oofs, ro["extra"], strict=True)))
+        say(f"\n### {noise} noise: in-sample against out of fold (`--folds {k}`)\n")
+        ro["compare"] = compare_settings(r, ro, args.boot, say)
+        say("\n" + cost_line(oofs))
+        res["noises"][noise] = {"in_sample": r, "out_of_fold": ro}
     if args.out:
-        Path(args.out).write_text("\n".join(lines) + "\n")
+        tmp = Path(args.out).with_suffix(".tmp")
+        tmp.write_text("\n".join(lines) + "\n")
+        tmp.replace(args.out)
     return res
 
 
@@ -547,6 +857,9 @@ def main(argv: list[str] | None = None) -> None:
     f.add_argument("--noise-rate", type=float, default=0.08)
     f.add_argument("--ambiguous-rate", type=float, default=0.03)
     f.add_argument("--work", required=True)
+    f.add_argument("--folds", type=int, default=0,
+                   help="K: run `bddoia audit --folds K` on each existing fit and store its "
+                        "out-of-fold evidence (one pickle per fit)")
     ff = sub.add_parser("fit-fusion", help="fit the shipped fusion coefficients (tuning seeds)")
     ff.add_argument("--noise", default="annotator")
     ff.add_argument("--seeds", required=True)
@@ -557,10 +870,15 @@ def main(argv: list[str] | None = None) -> None:
     sc.add_argument("--work", required=True)
     sc.add_argument("--boot", type=int, default=1000)
     sc.add_argument("--out", default=None, help="also write the tables (markdown) here")
+    sc.add_argument("--folds", type=int, default=0,
+                    help="K: also score the out-of-fold evidence of `fit --folds K`, side by "
+                         "side with in-sample")
     args = ap.parse_args(argv)
     print("command: python benchmarks/bench_noise.py " + " ".join(argv or sys.argv[1:]),
           flush=True)
-    if args.stage == "fit":
+    if args.stage == "fit" and args.folds:
+        fit_folds_main(args)
+    elif args.stage == "fit":
         fit_main(args)
     elif args.stage == "fit-fusion":
         fit_fusion_main(args)
