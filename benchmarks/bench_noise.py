@@ -392,13 +392,48 @@ def fit_folds_dataset(fit: dict, root: Path, k: int) -> dict:
             "notices": list(res.notices)}
 
 
+def retime_main_run(root: Path) -> float:
+    """Seconds of the main run's training repeated now (its checkpoint's own recipe, into a
+    scratch run folder that is removed), so that the fold trainings' cost is compared with a
+    main run under the same load."""
+    import shutil
+
+    from bddoia_tools.model.checkpoint import load_checkpoint
+    from bddoia_tools.pipelines.train import fold_run
+
+    tc = dict(load_checkpoint(root / "run" / "best.pt")["train_config"])
+    out = root / "run-retime"
+    tc.update(out=str(out), force=True, resume=False)
+    t0 = time.perf_counter()
+    fold_run(tc)
+    seconds = time.perf_counter() - t0
+    shutil.rmtree(out, ignore_errors=True)
+    return seconds
+
+
+def _write_pickle(dest: Path, obj: dict) -> None:
+    tmp = dest.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(obj))
+    tmp.replace(dest)
+
+
 def fit_folds_main(args) -> None:
-    """``fit --folds K``: the out-of-fold evidence of every existing fit (skips existing)."""
+    """``fit --folds K``: the out-of-fold evidence of every existing fit (skips existing); with
+    ``--retime-main``, the main run's training repeated beside it under the same load."""
     work = Path(args.work)
     for noise in args.noise.split(","):
         for seed in [int(s) for s in args.seeds.split(",")]:
             dest = folds_path(work, noise, seed, args.folds)
             src = work / "fits" / f"{noise}-{seed}.pkl"
+            if dest.is_file() and args.retime_main:
+                oof = pickle.loads(dest.read_bytes())
+                if "seconds_main_rerun" not in oof:
+                    oof["seconds_main_rerun"] = retime_main_run(work / f"{noise}-{seed}")
+                    _write_pickle(dest, oof)
+                print(f"{noise} seed {seed}: the main run's training again "
+                      f"{oof['seconds_main_rerun']:.0f} s (first {oof['seconds_main']:.0f} s); the "
+                      f"fold trainings {sum(oof['seconds_folds']):.0f} s", flush=True)
+                continue
             if dest.is_file():
                 print(f"{dest} exists, skipped", flush=True)
                 continue
@@ -408,9 +443,7 @@ def fit_folds_main(args) -> None:
             fit = pickle.loads(src.read_bytes())
             oof = fit_folds_dataset(fit, work / f"{noise}-{seed}", args.folds)
             oof.update(noise=noise, seed=seed)
-            tmp = dest.with_suffix(".tmp")
-            tmp.write_bytes(pickle.dumps(oof))
-            tmp.replace(dest)
+            _write_pickle(dest, oof)
             sf = oof["seconds_folds"]
             print(f"{noise} seed {seed} --folds {args.folds}: fold trainings "
                   + ", ".join(f"{s:.0f}" for s in sf) + f" s (sum {sum(sf):.0f} s = "
@@ -786,11 +819,18 @@ def compare_settings(ins: dict, oof: dict, boot: int, say) -> dict:
 def cost_line(folds: list[dict]) -> str:
     """The K fold trainings' wall time against the main run's training, per seed and mean."""
     ratio = [sum(o["seconds_folds"]) / o["seconds_main"] for o in folds]
-    return ("wall time of the K fold trainings / the main run's training: mean "
+    line = ("wall time of the K fold trainings / the main run's training: mean "
             f"{np.mean(ratio):.2f}x, per seed " + ", ".join(
                 f"{sum(o['seconds_folds']):.0f}/{o['seconds_main']:.0f} s" for o in folds)
             + "; the whole `audit --folds` per seed " + ", ".join(
                 f"{o['seconds_audit']:.0f} s" for o in folds))
+    again = [o for o in folds if "seconds_main_rerun" in o]
+    if again:
+        line += ("; against the main run's training repeated beside them (`--retime-main`): "
+                 f"mean {np.mean([sum(o['seconds_folds']) / o['seconds_main_rerun'] for o in again]):.2f}x, "
+                 + ", ".join(f"{sum(o['seconds_folds']):.0f}/{o['seconds_main_rerun']:.0f} s"
+                             for o in again))
+    return line
 
 
 def score_main(args) -> dict:
@@ -860,6 +900,9 @@ def main(argv: list[str] | None = None) -> None:
     f.add_argument("--folds", type=int, default=0,
                    help="K: run `bddoia audit --folds K` on each existing fit and store its "
                         "out-of-fold evidence (one pickle per fit)")
+    f.add_argument("--retime-main", action="store_true",
+                   help="with --folds, for fits that have it: train the main run's recipe again "
+                        "now, for the fold trainings' cost under the same load")
     ff = sub.add_parser("fit-fusion", help="fit the shipped fusion coefficients (tuning seeds)")
     ff.add_argument("--noise", default="annotator")
     ff.add_argument("--seeds", required=True)
