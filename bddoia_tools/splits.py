@@ -372,21 +372,27 @@ def _label_column(col: pd.Series, kept: np.ndarray, n: int, what: str, rec: pd.D
 def pair_indices(records: pd.DataFrame, pairs: pd.DataFrame) -> tuple[np.ndarray, int]:
     """Row indices ``(P, 2)`` of the pairs whose both ends are manifest records; and the number
     of pairs that name a record not in the manifest (ignored)."""
+    idx, rows = _pair_rows(records, pairs)
+    return idx, len(pairs) - len(rows)
+
+
+def _pair_rows(records: pd.DataFrame, pairs: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pair_indices`' ``(P, 2)`` record indices, and the ``(P,)`` row of ``pairs`` each
+    one comes from."""
     index: dict[tuple[Any, Any], int] = {}
     keep = records["keep"].tolist()
     for i, key in enumerate(zip(records["split"], records["file_name"], strict=True)):
         j = index.get(key)
         if j is None or (keep[i] and not keep[j]):  # a repeated key names its kept record
             index[key] = i
-    out, unknown = [], 0
-    for a_s, a_f, b_s, b_f in zip(pairs["a_split"], pairs["a_file"], pairs["b_split"],
-                                  pairs["b_file"], strict=True):
-        ia, ib = index.get((a_s, a_f)), index.get((b_s, b_f))
-        if ia is None or ib is None:
-            unknown += 1
-            continue
-        out.append((ia, ib))
-    return np.asarray(out, dtype=np.int64).reshape(-1, 2), unknown
+    out, rows = [], []
+    for p, key in enumerate(zip(pairs["a_split"], pairs["a_file"], pairs["b_split"],
+                                pairs["b_file"], strict=True)):
+        ia, ib = index.get(key[:2]), index.get(key[2:])
+        if ia is not None and ib is not None:
+            out.append((ia, ib))
+            rows.append(p)
+    return np.asarray(out, dtype=np.int64).reshape(-1, 2), np.asarray(rows, dtype=np.int64)
 
 
 def assign_groups(records: pd.DataFrame, pair_idx: np.ndarray) -> np.ndarray:
@@ -510,7 +516,9 @@ def make_splits(
     """
     rec = inp.records
     notices = list(inp.notices)
-    pair_idx, unknown = pair_indices(rec, inp.pairs)
+    pair_idx, rows = _pair_rows(rec, inp.pairs)
+    known_pairs = inp.pairs.iloc[rows].reset_index(drop=True)  # row p describes pair_idx[p]
+    unknown = len(inp.pairs) - len(rows)
     if unknown:
         notices.append(f"{unknown} duplicate pairs name records not in the manifest; ignored")
     groups = assign_groups(rec, pair_idx)
@@ -524,12 +532,12 @@ def make_splits(
     for i in kept:
         released[i] = released_all[i]
 
-    input_leaks = find_leaks(rec, released, pair_idx, inp.pairs, groups)
+    input_leaks = find_leaks(rec, released, pair_idx, known_pairs, groups)
     if config.mode == "original":
         assigned, repairs = _assign_original(kept, groups, released, config.leak_policy, len(rec))
     else:
         assigned, repairs = _assign_resplit(kept, groups, inp, config), []
-    output_leaks = find_leaks(rec, assigned, pair_idx, inp.pairs, groups)
+    output_leaks = find_leaks(rec, assigned, pair_idx, known_pairs, groups)
     found = {k: v["count"] for k, v in output_leaks.items()}
     if any(found.values()):  # pragma: no cover - a bug, not a user error
         raise RuntimeError(f"splits: the toolkit's own split leaks {found}")
