@@ -358,8 +358,9 @@ def _label_column(col: pd.Series, kept: np.ndarray, n: int, what: str, rec: pd.D
         )
         if not ok:
             key = f"{rec['split'].iloc[i]}/{rec['file_name'].iloc[i]}"
+            shown = v if arr is None else arr.tolist()  # a list, not a multi-line array repr
             raise ManifestError(
-                f"{path}: kept record {key} has invalid {what} {v!r} (expected {n} values of "
+                f"{path}: kept record {key} has invalid {what} {shown!r} (expected {n} values of "
                 "0/1); the manifest is inconsistent; re-run `bddoia clean`"
             )
         out[i] = arr.astype(np.int8)
