@@ -7,10 +7,14 @@ detection AUPRC on the tuning seed, never on a reported one) and a seeded random
 truthful simulated reviewer looks at the top k (a share of train) and, for every looked-at
 image whose labels differ from the planted truth, writes a correction with the true labels.
 The corrections go through ``bddoia apply`` (:func:`bddoia_tools.apply.apply_corrections`)
-into a corrected copy of the released-format dataset, then ``bddoia clean`` and ``bddoia
-splits``; the train/val/test membership must be the uncorrected run's (:func:`check_membership`),
-so every arm trains on the same images. The model then retrains from the seed's phase-1
-checkpoint with the same seed, schedule and data order in every arm (:func:`retrain_config`),
+into a corrected copy of the released-format dataset, then ``bddoia clean`` (it must keep
+exactly the images the uncorrected run kept: :func:`check_membership`) and ``bddoia splits``.
+``splits --mode resplit`` stratifies on the labels, so on corrected labels it moves images
+between splits (how many is recorded); the arms therefore keep the uncorrected run's
+assignment with the corrected copy's labels (:func:`matched_splits`), and every arm trains,
+validates and tests on the same images. The model then retrains from the seed's phase-1
+checkpoint with the same seed, schedule and data order in every arm (:func:`retrain_config`:
+the demo's phase-2 schedule as a plain fine-tune),
 and is scored on test against the clean (planted-truth) labels. Two bounds per seed: ``none``
 (no fixes, the corrections file is empty) and ``oracle`` (every planted train error fixed).
 
@@ -360,21 +364,18 @@ def corrected_splits(sd: SeedData, rows: list[dict], arm_dir: Path,
 
 
 def retrain_config(sd: SeedData, splits: Path, out: Path, cache: Path):
-    """The retraining of every arm of a seed: the ablation's matched control (a plain phase-2
-    fine-tune with :class:`bddoia_tools.pipelines.ablate.AblateConfig`'s default epochs, lr
-    and batch) from the seed's 12-epoch phase-1 checkpoint, the fit's seed, one torch thread
-    (the same float summation order in every arm)."""
-    from dataclasses import fields
-
-    from bddoia_tools.pipelines.ablate import AblateConfig
+    """The retraining of every arm of a seed: a plain fine-tune (no SP, no RW) on the arm's
+    labels from the seed's 12-epoch phase-1 checkpoint with the demo's phase-2 schedule
+    (:class:`bddoia_tools.cli.demo.DemoConfig`'s epochs, lr and batch; the phase's lr step),
+    the fit's seed and one torch thread (the same float summation order in every arm)."""
+    from bddoia_tools.cli.demo import DemoConfig
     from bddoia_tools.pipelines.train import TrainConfig
 
-    d = {f.name: f.default for f in fields(AblateConfig)}
-    epochs = int(d["epochs_phase2"])
+    demo = DemoConfig(out=out)
     return TrainConfig(splits_dir=str(splits), out=str(out), phase=2,
-                       init=str(sd.root / "run" / "best.pt"), epochs=epochs,
-                       lr=float(d["lr_phase2"][0]), lr_step=epochs, patience=epochs,
-                       batch_size=int(d["batch_size"]), seed=sd.seed,
+                       init=str(sd.root / "run" / "best.pt"), epochs=demo.epochs_phase2,
+                       lr=demo.lr_phase2, patience=demo.epochs_phase2,
+                       batch_size=demo.batch_size, seed=sd.seed,
                        boxes=str(sd.root / "synth" / "boxes.parquet"),
                        cache_dir=str(cache / "features"), torch_threads=1,
                        early_stop="val_auc", force=True)
