@@ -525,10 +525,8 @@ def make_splits(
     groups = assign_groups(rec, pair_idx)
     files = rec["file_name"].tolist()
     released_all = rec["split"].tolist()
+    # the result does not depend on the order of kept: every step below counts, or sorts
     kept = np.flatnonzero(rec["keep"].to_numpy())
-    # Canonical order (by split, file name) so the result does not depend on row order.
-    kept = np.array(sorted(kept.tolist(), key=lambda i: (released_all[i], files[i])),
-                    dtype=np.int64)
     released: list[str | None] = [None] * len(rec)
     for i in kept:
         released[i] = released_all[i]
