@@ -99,7 +99,8 @@ class OIANet(nn.Module):
         outs, weights, picks = [], [], []
         for selector, head in zip(self.selectors, self.heads, strict=True):
             score = selector(torch.cat([g_rep, loc], dim=-1)).squeeze(-1)  # (B, P)
-            score = score.masked_fill(~mask, -1e9)
+            # the lowest value of score's dtype: float16 under autocast cannot hold -1e9
+            score = score.masked_fill(~mask, torch.finfo(score.dtype).min)
             top, idx = score.topk(k, dim=1)  # (B, k)
             valid = torch.gather(mask, 1, idx).to(loc.dtype)
             w = torch.softmax(top, dim=1) * valid  # padded boxes weigh 0
