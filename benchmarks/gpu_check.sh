@@ -8,11 +8,11 @@
 #
 # Steps: a random-init torchvision Faster R-CNN R50-FPN state_dict as the detector weights file
 # (oia-r50 only; this checks the path, not accuracy) -> synth N images -> clean -> splits ->
-# train 2 epochs (images/s, peak GPU memory, every loss finite) -> features into a fresh cache
-# (images/s) -> audit -> torchrun --nproc_per_node 1 (a process-group all_reduce on nccl, gloo
-# on the CPU, and one epoch of `bddoia train` under the launcher) -> the checkpoint loads,
-# evaluates and audits with --device cpu. Mixed precision: `bddoia train` has no option for it,
-# so the check trains in float32 and tests/test_gpu.py covers autocast at the model level.
+# train 2 epochs with --amp (images/s, peak GPU memory, every loss finite) -> features into a
+# fresh cache (images/s) -> audit -> torchrun --nproc_per_node 1 (a process-group all_reduce on
+# nccl, gloo on the CPU, and one --amp epoch of `bddoia train` under the launcher) -> the
+# checkpoint loads, evaluates and audits with --device cpu. --amp is float16 autocast with loss
+# scaling on CUDA, bfloat16 autocast in the CPU dry run; checkpoints stay float32.
 # Prints one line per step and a summary; exits non-zero on the first failure.
 set -euo pipefail
 
@@ -102,14 +102,15 @@ cli.main(["-q", "train", *extra, "--out", run, "--force"], prog_name="bddoia",
 wall = time.perf_counter() - t0
 peak = torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else 0.0
 s = json.load(open(f"{run}/summary.json"))
+amp = json.load(open(f"{run}/config.json"))["amp"]
 print(f"gpu_check: train {s['epochs_completed']} epochs on {s['train_images']} images in "
       f"{wall:.1f} s wall, {s['train_images_per_s']:.1f} train images/s, peak GPU memory "
-      f"{peak:.0f} MiB")
+      f"{peak:.0f} MiB, mixed precision {'on' if amp else 'off'}")
 EOF
 }
 TRAIN_ARGS=("$WORK/out/splits" --model "$MODEL" "${WEIGHTS_ARGS[@]}" "${FREEZE[@]}"
             --image-size "$IMAGE_SIZE"
-            --batch-size "$BATCH" --device "$DEVICE" --seed 0)
+            --batch-size "$BATCH" --device "$DEVICE" --seed 0 --amp)
 train_run "$WORK/runs/p1" "${TRAIN_ARGS[@]}" --epochs 2
 
 "$PY" - "$WORK/runs/p1" <<'EOF'

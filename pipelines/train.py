@@ -350,6 +350,7 @@ class _Run:
     opt: Any = None
     sched: Any = None
     objective: Any = None  # the head's settings (model.heads.Objective)
+    amp: Any = None  # the training steps' precision (pipelines.precision.MixedPrecision)
     kl_offset: int = 0  # phase 2 continues the KL annealing of its --init run
 
     @property
@@ -438,6 +439,7 @@ def _build_model(cfg: TrainConfig, init_ckpt: dict | None, plan: ThreadPlan, dis
     import torch
 
     from bddoia_tools.pipelines.data import load_split
+    from bddoia_tools.pipelines.precision import MixedPrecision
 
     device = cfg.device
     if device.startswith("cuda") and dist.world > 1:
@@ -473,7 +475,7 @@ def _build_model(cfg: TrainConfig, init_ckpt: dict | None, plan: ThreadPlan, dis
         init_weights_from(model, init_ckpt, sp_perturb=cfg.sp_perturb, seed=cfg.seed)
     model.to(device)
     return _Run(cfg, dist, device, plan, label_map, train_d, val_d, mcfg, model,
-                {"det_weights": det_weights})
+                {"det_weights": det_weights}, amp=MixedPrecision(cfg.amp, device))
 
 
 def _build_sources(run: _Run, init_ckpt: dict | None, tables: tuple) -> None:
@@ -616,6 +618,7 @@ def _resume(run: _Run, last: dict, prog: _Progress) -> None:
     run.sched.load_state_dict(last["scheduler"])
     _set_rng_state(last["rng"])
     ex = last["extra"]
+    run.amp.load_state_dict(ex.get("amp_scaler"))
     prog.start_epoch = int(last["epoch"]) + 1
     prog.best_score, prog.best_epoch = ex.get("best_score"), int(ex["best_epoch"])
     prog.bad = int(ex["bad"])
@@ -660,12 +663,11 @@ def _run_epoch(run: _Run, prog: _Progress, epoch: int, *, probe: bool,
             t_probe = time.perf_counter()
         idx = order[s : s + per_rank]
         b = run.src_t.batch(idx)
-        outp = forward_batch(run.net, b, device)
+        outp = run.amp.forward(forward_batch, run.net, b, device)  # "raw" in float32
         loss, per = model.objective(outp["raw"], b["y"].to(device), epoch + run.kl_offset,
                                     run.objective, sample_weight=b["weight"].to(device))
         run.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        run.opt.step()
+        run.amp.backward_step(loss, run.opt)
         tot += float((per.detach() * b["weight"].to(device)).sum())
         cnt += len(per)
         if rec is not None:
@@ -770,7 +772,7 @@ def _save_epoch(run: _Run, prog: _Progress, row: dict, epoch: int, improved: boo
                     scheduler=run.sched.state_dict(), rng=_rng_state(),
                     extra={"best_score": prog.best_score, "best_epoch": prog.best_epoch,
                            "bad": prog.bad, "reweight": prog.tables[0],
-                           "augment_table": prog.tables[1],
+                           "augment_table": prog.tables[1], "amp_scaler": run.amp.state_dict(),
                            "metrics_rows": [_plain(r) for r in prog.rows]})
     if improved:
         save_checkpoint(out / "best.pt", run.model, **common)

@@ -110,6 +110,10 @@ class TrainConfig:
     # run
     seed: int = 0
     device: str = "cpu"
+    # mixed precision in the training steps (pipelines/precision.py): float16 autocast with
+    # loss scaling on CUDA, bfloat16 autocast on the CPU; weights and checkpoints stay float32.
+    # Not free on --resume: it changes what is trained (rounding of every step)
+    amp: bool = False
     # 0 = choose from the CPUs this process has and the load beside it (bddoia_tools.parallel)
     threads: int = 0  # image-decoding threads
     torch_threads: int = 0  # torch intra-op threads

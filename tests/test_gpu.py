@@ -7,11 +7,13 @@ of benchmarks/gpu_check.sh, the script that checks the whole GPU path on a GPU m
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -105,6 +107,56 @@ def test_a_cuda_checkpoint_loads_on_the_cpu_and_back(cuda, tmp_path):
                                    rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.gpu
+def test_train_amp_on_cuda_scales_the_loss_and_saves_float32(cuda, tmp_path):
+    """`train --amp` on CUDA: float16 autocast with a loss scaler whose state last.pt carries;
+    finite losses; best.pt is float32 and predicts on the CPU without --amp."""
+    from test_train import make_toy
+
+    from bddoia_tools.pipelines.predict import predict
+    from bddoia_tools.pipelines.train import TrainConfig, train
+
+    splits = make_toy(tmp_path / "toy", n={"train": 24, "val": 8, "test": 8})
+    run = tmp_path / "run"
+    cfg = TrainConfig(splits_dir=str(splits), out=str(run), image_size=SIZE, epochs=2,
+                      batch_size=8, hidden=32, width=16, seed=0, device="cuda", amp=True,
+                      cache_dir=str(tmp_path / "cache"))
+    s = train(cfg)
+    assert s.epochs_completed == 2
+    last = torch.load(run / "last.pt", weights_only=True)
+    assert last["train_config"]["amp"] is True
+    scaler = last["extra"]["amp_scaler"]
+    assert scaler is not None and scaler["scale"] > 0  # float16: the loss was scaled
+    for row in last["extra"]["metrics_rows"]:
+        assert all(math.isfinite(row[k]) for k in ("train_loss", "val_loss")), row
+    ck = load_checkpoint(run / "best.pt")
+    assert {t.dtype for t in ck["state_dict"].values() if t.is_floating_point()} == \
+        {torch.float32}
+    pred = predict(run / "best.pt", splits, "test", cache_dir=tmp_path / "cache", device="cpu")
+    assert np.isfinite(pred.alpha).all() and np.isfinite(pred.beta).all()
+
+
+@pytest.mark.gpu
+def test_train_amp_on_cuda_resumes_with_its_loss_scale(cuda, tmp_path):
+    """An interrupted --amp run resumed carries on with the loss scaler of an uninterrupted
+    one (its scale and its count of steps since the last overflow)."""
+    from test_train import make_toy
+
+    from bddoia_tools.pipelines.train import TrainConfig, train
+
+    splits = make_toy(tmp_path / "toy", n={"train": 24, "val": 8, "test": 8})
+    kw = {"splits_dir": str(splits), "image_size": SIZE, "batch_size": 8, "hidden": 32,
+          "width": 16, "seed": 0, "device": "cuda", "amp": True,
+          "cache_dir": str(tmp_path / "cache")}
+    train(TrainConfig(out=str(tmp_path / "ref"), epochs=2, **kw))
+    train(TrainConfig(out=str(tmp_path / "run"), epochs=1, **kw))
+    train(TrainConfig(out=str(tmp_path / "run"), epochs=2, resume=True, **kw))
+    ref, run = (torch.load(tmp_path / d / "last.pt", weights_only=True) for d in ("ref", "run"))
+    assert run["epoch"] == 1 and run["train_config"]["amp"] is True
+    assert run["extra"]["amp_scaler"] == ref["extra"]["amp_scaler"]
+    assert all(math.isfinite(r["train_loss"]) for r in run["extra"]["metrics_rows"])
+
+
 @pytest.mark.slow  # a dozen fresh interpreters: about a minute of CPU
 def test_gpu_check_dry_run_on_the_cpu(tmp_path):
     env = dict(os.environ, PYTHON=sys.executable)
@@ -113,7 +165,7 @@ def test_gpu_check_dry_run_on_the_cpu(tmp_path):
                        capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     out = p.stdout
-    for line in ("gpu_check: CPU dry run", "losses recorded, all finite",
+    for line in ("gpu_check: CPU dry run", "mixed precision on", "losses recorded, all finite",
                  "images/s (process start", "gloo all_reduce over 1 process(es) ok",
                  "torchrun --nproc_per_node 1: process group and one training epoch",
                  "the checkpoint evaluates and audits on the CPU", "all checks passed"):

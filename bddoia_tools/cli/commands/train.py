@@ -113,6 +113,10 @@ def _four_floats(v: str | None) -> tuple[float, ...] | None:
               help="Never read the feature cache or the decoded-image cache.")
 @click.option("--device", default=None, callback=check_device_option,
               help="cpu (default) or cuda.")
+@click.option("--amp/--no-amp", "amp", default=None,
+              help="Mixed precision in the training steps: float16 autocast with loss scaling "
+                   "on CUDA, bfloat16 autocast on the CPU; weights and checkpoints stay float32 "
+                   "(default off).")
 @click.option("--threads", type=click.IntRange(min=0), default=None,
               help="Image-decoding threads (0 = the CPUs free for this run; default).")
 @click.option("--torch-threads", type=click.IntRange(min=0), default=None,
@@ -133,6 +137,8 @@ def train(splits_dir, out, config_file, no_cache, resume, force, seed, label_map
     Examples:
       bddoia train C/splits --out runs/edl --epochs 30 --image-size 256x144 --batch-size 32
       bddoia train C/splits --out runs/bce --head bce
+      bddoia train C/splits --out runs/r50 --model oia-r50 --detector-weights frcnn.pt \\
+          --device cuda --amp
       bddoia train C/splits --out runs/p2 --phase 2 --init runs/edl/best.pt \\
           --separate-selectors --reweight A/reweighting --augment-table A/augmentation_candidates
       bddoia train --resume runs/edl --epochs 40
@@ -170,7 +176,8 @@ def train(splits_dir, out, config_file, no_cache, resume, force, seed, label_map
     s = run_train(cfg)
     echo_err(f"trained {s.epochs_completed} epochs on {s.train_images} images in {s.seconds:.1f} s "
              f"({s.train_images_per_s:.0f} images/s, "
-             f"{'cached features' if s.cached_features else 'from images'})")
+             f"{'cached features' if s.cached_features else 'from images'}"
+             f"{', mixed precision' if cfg.amp else ''})")
     echo_err(f"best epoch {s.best_epoch}: {s.monitor} {s.best_score:.4f}; "
              f"val action F1all {s.val.get('val_action_F1all', float('nan')):.3f}, "
              f"explanation F1all {s.val.get('val_reason_F1all', float('nan')):.3f}")
