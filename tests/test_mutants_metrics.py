@@ -201,6 +201,11 @@ def test_reliability_bins_default_ten_bins_leave_empty_bins_nan():
     np.testing.assert_allclose(bins["accuracy"], [1, nan, nan, 0, nan, nan, nan, nan, nan, 1])
     np.testing.assert_allclose(bins["confidence"],
                                [0.52, nan, nan, 0.66, nan, nan, nan, nan, nan, 0.97])
+    # empty top bins are still there: one entry per array and bin
+    low = reliability_bins(np.array([1]), np.array([0.61]))
+    assert low["count"].tolist() == [0, 0, 1, 0, 0, 0, 0, 0, 0, 0]
+    assert low["accuracy"].shape == low["confidence"].shape == (10,)
+    assert low["accuracy"][2] == 1.0 and low["confidence"][2] == pytest.approx(0.61)
 
 
 def test_ece_bin_edges_and_the_last_bin():
