@@ -611,6 +611,11 @@ def seed_facts(f: dict, a: dict, t: dict) -> dict:
     for i in np.nonzero(pos)[0]:
         clean_y[i] = planted[str(f["train"]["names"][i])]["clean"]
     rules_clean = len(learn_rules(clean_y[:, :N_ACTIONS], clean_y[:, N_ACTIONS:]))
+    p_train = a["scored"]["train"].scores.p
+    # how well the evidence predicts the train images' true labels (the fold models' held-out p
+    # out of fold): mean AUROC over the labels that have both values
+    label_auc = [auroc(p_train[:, j], clean_y[:, j] == 1) for j in range(N_LABELS)
+                 if 0 < clean_y[:, j].sum() < len(clean_y)]
     tables = a["tables"]
     est = tables.estimated_label_errors
     tv = truth_of(f, "val")
@@ -641,6 +646,7 @@ def seed_facts(f: dict, a: dict, t: dict) -> dict:
         "auroc_mislabeled": auroc(a["fused"]["train"].score[both], pos[both]),
         "n_ambiguous": int(t["ambiguous"].sum()),
         "dynamics": a["evidence"]["train"].dynamics is not None,
+        "train_auc_clean": float(np.mean(label_auc)) if label_auc else float("nan"),
         "val_auc": f["val_metrics"].get("val_auc"),
         "val_action_F1all": f["val_metrics"].get("val_action_F1all"),
     }

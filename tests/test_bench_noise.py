@@ -188,6 +188,8 @@ def test_score_folds_sets_out_of_fold_beside_in_sample(tmp_path, capsys):
     ins, oof = r["in_sample"], r["out_of_fold"]
     assert [e["seed"] for e in ins["extra"]] == [e["seed"] for e in oof["extra"]] == [0, 1]
     assert not oof["extra"][0]["dynamics"] and ins["extra"][0]["dynamics"]
+    # the fake in-sample p separates the true labels perfectly; the held-out p does not
+    assert ins["extra"][0]["train_auc_clean"] == 1.0 > oof["extra"][0]["train_auc_clean"]
     assert "ours: neighbours alone" in ins["per"] and "ours: neighbours alone" not in oof["per"]
     assert {bn.HYBRID, bn.WRITTEN} <= set(oof["boot"])
     # the out-of-fold cleanlab scores are cleanlab's on the out-of-fold p, not the in-sample p
