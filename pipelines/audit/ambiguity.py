@@ -45,10 +45,10 @@ class DuplicateConflict:
 
 
 def duplicate_conflicts(manifest: Any, codes: Sequence[str]) -> dict[tuple[str, str], DuplicateConflict]:
-    """For each kept record of a duplicate group, the labels its group members disagree on.
+    """For each record of a duplicate group, the labels its group members disagree on.
 
     Args:
-        manifest: the clean manifest DataFrame (``split, file_name, dup_group, keep, actions,
+        manifest: the clean manifest DataFrame (``split, file_name, dup_group, actions,
             reasons``).
         codes: the 25 label codes.
 
@@ -63,13 +63,13 @@ def duplicate_conflicts(manifest: Any, codes: Sequence[str]) -> dict[tuple[str, 
         vecs = []
         for row in g.itertuples(index=False):
             vec = label_vector(row.actions, row.reasons)
-            vecs.append((str(row.split), str(row.file_name), bool(row.keep), vec))
-        for split, fname, _keep, vec in vecs:
+            vecs.append((str(row.split), str(row.file_name), vec))
+        for split, fname, vec in vecs:
             if vec is None:
                 continue
             diff: set[int] = set()
             members = []
-            for s2, f2, _, v2 in vecs:
+            for s2, f2, v2 in vecs:
                 if v2 is None or (s2, f2) == (split, fname):
                     continue
                 d = {i for i in range(N_LABELS) if v2[i] != vec[i]}
@@ -170,8 +170,8 @@ def find_ambiguity(
         lm_flag = fused.score >= mislabel_threshold
         lm_score = fused.score
     else:
-        lm_flag = mask.any(axis=1) if s.n else np.zeros(0, dtype=bool)
-        lm_score = softmax_pool(m, temperature) if s.n else np.zeros(0)
+        lm_flag = mask.any(axis=1)
+        lm_score = softmax_pool(m, temperature)
     # the labels of a fused row: where p is on the other side of 1/2 from the annotation (the
     # label quality's view, which needs no Beta parameters), worst first, else the worst one
     doubt = np.abs(s.y - p) if fused is not None else m
@@ -180,9 +180,7 @@ def find_ambiguity(
         js = [int(j) for j in np.argsort(-doubt[i], kind="stable") if on[j]] or \
             [int(np.argmax(doubt[i]))]
         add(i, KIND_LIKELY_MISLABELED, lm_score[i], [codes[j] for j in js],
-            "; ".join(_fmt_label(codes, s, i, j)
-                      + (f" P(other)={m[i, j]:.3f}" if np.isfinite(m[i, j]) else "")
-                      for j in js[:3]))
+            "; ".join(f"{_fmt_label(codes, s, i, j)} P(other)={m[i, j]:.3f}" for j in js[:3]))
 
     amb_flag = _uncertainty_rows(s, img, u_thr, h_thr, scope_idx, codes, add)
     _structural_rows(s, codes, add, conflicts, rules, flagged_inconsistent)
@@ -200,7 +198,7 @@ def _uncertainty_rows(s: ScoredSplit, img: dict[str, np.ndarray], u_thr: float, 
     eh = s.scores.expected_entropy
     if s.dyn_expected_entropy is not None:
         eh = np.where(np.isfinite(s.dyn_expected_entropy), s.dyn_expected_entropy, eh)
-    amb_flag = (img["h_score"] >= h_thr) & (img["u_score"] < u_thr) if s.n else np.zeros(0, dtype=bool)
+    amb_flag = (img["h_score"] >= h_thr) & (img["u_score"] < u_thr)
     ent = s.scores.entropy
     for i in np.nonzero(amb_flag)[0]:
         js = [j for j in sorted(scope_idx, key=lambda j: (-ent[i, j], j)) if ent[i, j] >= h_thr]
@@ -212,7 +210,7 @@ def _uncertainty_rows(s: ScoredSplit, img: dict[str, np.ndarray], u_thr: float, 
             + "; ".join(f"{codes[j]}: E[H]={eh[i, j]:.3f} p={p[i, j]:.3f}" for j in js[:3]))
 
     # model does not know: little evidence either way (u_score >= u_thr); score = u_score
-    u_flag = img["u_score"] >= u_thr if s.n else np.zeros(0, dtype=bool)
+    u_flag = img["u_score"] >= u_thr
     for i in np.nonzero(u_flag)[0]:
         js = [j for j in sorted(scope_idx, key=lambda j: (-u[i, j], j)) if u[i, j] >= u_thr]
         js = js or [max(scope_idx, key=lambda j: (u[i, j], -j))]
