@@ -26,12 +26,15 @@ the README's CPU model (random init: the time does not depend on the weights): i
 makes every grid variant from the image resized to the model's input, against the same grid
 applied to the decoded 1280x720 image before the resize (:func:`full_image_variant_scores`),
 alternating in one run; it prints both, their ratio and how far the two paths' u differ.
+``--amp-steps`` only times training steps (forward, float32 objective, backward, Adam) of that
+model at batch 4, float32 against ``train --amp``'s autocast on this machine's CPU.
 
 Linux only (/proc). Example:
     nice -n 10 python benchmarks/bench_fullsize.py --scale 0.05 --work /tmp/full05
     nice -n 10 python benchmarks/bench_fullsize.py --scale 1 --work /tmp/full --json full.json
     python benchmarks/bench_fullsize.py --user-view --work /tmp/uv
     nice -n 10 python benchmarks/bench_fullsize.py --variants 128 --work /tmp/var
+    nice -n 10 python benchmarks/bench_fullsize.py --amp-steps --work /tmp/amp
 """
 
 from __future__ import annotations
@@ -373,6 +376,50 @@ def variant_speed(work: Path, n: int, log, repeats: int = 3, batch: int = 32) ->
     return res
 
 
+def amp_speed(log, steps: int = 10, repeats: int = 3, batch: int = 4) -> dict:
+    """CPU seconds per training step of the README's CPU model (``tiny`` at 320x184, 20 boxes
+    per image, one torch thread), float32 against :class:`MixedPrecision` on the CPU, after 3
+    warm-up steps; ``repeats`` alternating runs of ``steps`` steps each."""
+    import torch
+
+    from bddoia_tools.model.config import ModelConfig
+    from bddoia_tools.model.registry import create_model
+    from bddoia_tools.pipelines.precision import MixedPrecision, cpu_has_bfloat16
+
+    torch.set_num_threads(1)
+    w, h, n_box = 320, 184, 20
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(batch, 3, h, w, generator=g)
+    xy = torch.rand(batch, n_box, 2, generator=g) * torch.tensor([w - 40.0, h - 40.0])
+    boxes, mask = torch.cat([xy, xy + 30], -1), torch.ones(batch, n_box, dtype=torch.bool)
+    y = torch.randint(0, 2, (batch, 25), generator=g)
+    ms: dict[str, list[float]] = {"float32": [], "amp": []}
+    for _ in range(repeats):
+        for name in ms:
+            torch.manual_seed(0)
+            model = create_model(ModelConfig(name="tiny", image_size=(w, h))).train()
+            opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+            amp = MixedPrecision(name == "amp", "cpu")
+            objective = model.head_kind.objective_type()
+            for k in range(3 + steps):
+                if k == 3:
+                    c0 = time.process_time()
+                out = amp.forward(model, boxes, mask, images)
+                loss, _ = model.objective(out["raw"], y, 5, objective)
+                opt.zero_grad()
+                amp.backward_step(loss, opt)
+            ms[name].append(1000 * (time.process_time() - c0) / steps)
+    res = {"cpu_bfloat16": cpu_has_bfloat16(), "amp": MixedPrecision(True, "cpu").describe(),
+           "batch": batch, "steps": steps,
+           "float32_ms": [round(v, 1) for v in ms["float32"]],
+           "amp_ms": [round(v, 1) for v in ms["amp"]],
+           "amp_over_float32": round(float(np.median(ms["amp"]) / np.median(ms["float32"])), 2)}
+    log(f"training step, batch {batch}: float32 {np.median(ms['float32']):.1f} ms CPU, --amp "
+        f"({res['amp']}) {np.median(ms['amp']):.1f} ms CPU: {res['amp_over_float32']:.2f}x; "
+        + json.dumps(res))
+    return res
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -396,6 +443,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", type=int, metavar="N", default=0,
                     help="only time the augmentation search's variant scoring on N synthetic "
                     "1280x720 images, resize-first against the original-size transforms")
+    ap.add_argument("--amp-steps", action="store_true",
+                    help="only time training steps of the README's CPU model, float32 against "
+                    "train --amp's autocast on this CPU")
     a = ap.parse_args(argv)
     if not 0 < a.scale <= 1:
         ap.error("--scale must be in (0, 1]")
@@ -410,8 +460,8 @@ def main(argv: list[str] | None = None) -> int:
         logf.write(msg + "\n")
         logf.flush()
 
-    if a.variants:
-        res = variant_speed(w, a.variants, log)
+    if a.variants or a.amp_steps:
+        res = variant_speed(w, a.variants, log) if a.variants else amp_speed(log)
         if a.json:
             a.json.write_text(json.dumps(res, indent=1))
         return 0

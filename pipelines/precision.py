@@ -20,6 +20,24 @@ from bddoia_tools.errors import ConfigError
 AMP_DTYPES: dict[str, torch.dtype] = {"cuda": torch.float16, "cpu": torch.bfloat16}
 
 
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU runs bfloat16 natively (oneDNN's check: AVX-512 BF16 or AMX); True
+    when torch cannot say."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return True
+
+
+def amp_note(device: str) -> str | None:
+    """A line for the person starting ``--amp`` on ``device`` where it will be slow: on a CPU
+    without bfloat16 instructions autocast emulates it, several times slower than float32."""
+    if torch.device(device).type != "cpu" or cpu_has_bfloat16():
+        return None
+    return ("--amp: this CPU has no bfloat16 instructions, so bfloat16 autocast runs slower "
+            "than float32 here (docs/BENCHMARKS.md, Full size); drop --amp on this machine")
+
+
 class MixedPrecision:
     """The training step's precision on ``device``: float32 when not ``enabled``."""
 

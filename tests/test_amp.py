@@ -61,6 +61,7 @@ def test_the_forward_pass_under_autocast_is_finite_with_padded_boxes(dtype):
 def test_train_amp_on_the_cpu_and_its_checkpoint_without_it(toy, tmp_path):
     out = _train(toy, tmp_path / "amp", "--amp", "--epochs", "2")
     assert "mixed precision" in out
+    assert ("no bfloat16 instructions" in out) == (not precision.cpu_has_bfloat16())
     run = tmp_path / "amp"
     assert json.loads((run / "config.json").read_text())["amp"] is True
     m = pd.read_parquet(run / "metrics.parquet")
@@ -113,6 +114,14 @@ def test_the_loss_scaler_path_resumes_with_its_scale(toy, tmp_path, monkeypatch)
     cols = ["epoch", "train_loss", "val_loss"]
     pd.testing.assert_frame_equal(pd.read_parquet(ref / "metrics.parquet")[cols],
                                   pd.read_parquet(run / "metrics.parquet")[cols])
+
+
+def test_amp_on_a_cpu_without_bfloat16_says_it_is_slower(monkeypatch):
+    monkeypatch.setattr(precision, "cpu_has_bfloat16", lambda: False)
+    assert "no bfloat16 instructions" in precision.amp_note("cpu")
+    assert precision.amp_note("cuda") is None
+    monkeypatch.setattr(precision, "cpu_has_bfloat16", lambda: True)
+    assert precision.amp_note("cpu") is None
 
 
 def test_mixed_precision_settings_per_device():

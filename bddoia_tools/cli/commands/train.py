@@ -173,6 +173,11 @@ def train(splits_dir, out, config_file, no_cache, resume, force, seed, label_map
                                    "stopped run)")
         base.update({"splits_dir": str(splits_dir), "out": str(out), "force": force})
         cfg = TrainConfig.from_mapping(base, source)
+    if cfg.amp:
+        from bddoia_tools.pipelines.precision import amp_note  # lazy: torch
+
+        if note := amp_note(cfg.device):
+            echo_err(note)
     s = run_train(cfg)
     echo_err(f"trained {s.epochs_completed} epochs on {s.train_images} images in {s.seconds:.1f} s "
              f"({s.train_images_per_s:.0f} images/s, "
