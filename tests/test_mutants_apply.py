@@ -563,3 +563,123 @@ def test_refuse_source_folders(tmp_path):
     for ok in (tmp_path / "new", root.parent / "root2", tmp_path / "imgsx"):
         AP._refuse_source_folders(root, ok, img, ann)
     AP._refuse_source_folders(root, tmp_path / "o2", other_img, tmp_path / "ann")
+
+
+# ----------------------------------------------------------------------------- apply_corrections
+
+
+def _copy(root: Path, outside: Path) -> Path:
+    """A two-split copy: train a.png, sub/c.png, gone.png (no image), esc.png (a symlink out of
+    data/); val b.png."""
+    from bddoia_tools.oia_format import write_raw_split
+
+    (root / "data" / "sub").mkdir(parents=True)
+    for name in ("a.png", "b.png", "sub/c.png"):
+        (root / "data" / name).write_bytes(name.encode())
+    outside.write_bytes(b"secret")
+    (root / "data" / "esc.png").symlink_to(outside)
+    names = ["a.png", "sub/c.png", "gone.png", "esc.png"]
+    write_raw_split(root, "train", [{"id": i, "file_name": n} for i, n in enumerate(names)],
+                    [{"id": i, "category": [1, 0, 0, 0]} for i in range(4)],
+                    [{"reason": R1, "file_name": n} for n in names])
+    write_raw_split(root, "val", [{"id": 0, "file_name": "b.png"}],
+                    [{"id": 0, "category": [0, 1, 0, 0, 0]}], [{"reason": R1, "file_name": "b.png"}])
+    return root
+
+
+def test_apply_corrections_exact(tmp_path):
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    from bddoia_tools.outputs import marker_path
+    from bddoia_tools.tables import read_parquet_meta
+
+    root = _copy(tmp_path / "root", tmp_path / "secret.png")
+    sha_c = hashlib.sha256(b"sub/c.png").hexdigest()
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value,action,sha256\n"
+               "train,a.png,A1,1,,\n"
+               f"train,sub/c.png,R1,1,,{sha_c.upper()}\n"
+               "val,b.png,,,drop,\n")
+    out = tmp_path / "new"
+    res = AP.apply_corrections(root, str(fix), out)
+    assert res.out == out
+    assert res.written == {"train": 3, "val": 0}
+    assert res.linked == {"hardlink": 2, "missing": 1}
+    nw = (f"train_25k_images_actions.json:images[3] (unsafe path: resolves outside "
+          f"{root / 'data'} (to {tmp_path / 'secret.png'}): never written)")
+    assert res.changes == [
+        log_row("train", "esc.png", "not_written", source=nw),
+        log_row("train", "a.png", "set", "A1", 0, 1, "fix.csv: row 1 (line 2)"),
+        log_row("train", "sub/c.png", "set", "R1", 0, 1, "fix.csv: row 2 (line 3)"),
+        log_row("val", "b.png", "drop", source="fix.csv: row 3 (line 4)")]
+    assert res.seconds > 0
+    assert (out / "changes.csv").read_text() == (
+        "split,file_name,change,label,old,new,source\n"
+        f"train,esc.png,not_written,,,,{nw}\n"
+        "train,a.png,set,A1,0,1,fix.csv: row 1 (line 2)\n"
+        "train,sub/c.png,set,R1,0,1,fix.csv: row 2 (line 3)\n"
+        "val,b.png,drop,,,,fix.csv: row 3 (line 4)\n")
+    df = pd.read_parquet(out / "changes.parquet")
+    assert list(df.columns) == list(CHANGE_COLUMNS)
+    schema = pq.read_schema(out / "changes.parquet")
+    assert [str(schema.field(c).type) for c in ("old", "new")] == ["int8", "int8"]
+    assert df["old"].tolist()[1:3] == [0, 0] and pd.isna(df["old"][0])
+    assert read_parquet_meta(out / "changes.parquet") == {
+        "command": "apply", "root": str(root.resolve()), "corrections": str(fix.resolve())}
+    train = json.loads((out / "train_25k_images_actions.json").read_text())
+    assert train == {"images": [{"id": 0, "file_name": "a.png"}, {"id": 1, "file_name": "sub/c.png"},
+                                {"id": 2, "file_name": "gone.png"}],
+                     "annotations": [{"id": 0, "category": [1, 1, 0, 0]},
+                                     {"id": 1, "category": [1, 0, 0, 0]},
+                                     {"id": 2, "category": [1, 0, 0, 0]}]}
+    assert json.loads((out / "val_25k_images_actions.json").read_text()) == {
+        "images": [], "annotations": []}
+    reasons = {r["file_name"]: r["reason"] for r in
+               json.loads((out / "train_25k_images_reasons.json").read_text())}
+    assert reasons["sub/c.png"] == [1, 1] + [0] * 19 and reasons["a.png"] == R1
+    tables = ["changes.csv", "changes.parquet", "train_25k_images_actions.json",
+              "train_25k_images_reasons.json", "val_25k_images_actions.json",
+              "val_25k_images_reasons.json"]
+    m = json.loads(marker_path(out, "apply").read_text())
+    assert (m["complete"], sorted(m["files"])) == (True, sorted([*tables, "data/a.png",
+                                                                 "data/sub/c.png"]))
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == sorted(
+        [*tables, ".bddoia-apply.json", "data/a.png", "data/sub/c.png"])
+    # again with --force and a drop of sub/c.png: its image and empty folder go, nothing else
+    (out / "data" / "note.txt").write_text("user")
+    fix2 = _csv(tmp_path / "fix2.csv", "split,file_name,action\ntrain,sub/c.png,drop\n")
+    res = AP.apply_corrections(root, fix2, out, link="copy", force=True)
+    assert res.linked == {"copy": 2, "missing": 1}  # a.png and b.png (no longer dropped)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == sorted(
+        [*tables, ".bddoia-apply.json", "data", "data/a.png", "data/b.png", "data/note.txt"])
+    assert res.changes[-1] == log_row("train", "sub/c.png", "drop", source="fix2.csv: row 1 (line 2)")
+    assert (root / "data" / "sub" / "c.png").read_bytes() == b"sub/c.png"
+
+
+def test_apply_corrections_checks_the_image_sha256(tmp_path):
+    root = _copy(tmp_path / "root", tmp_path / "secret.png")
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value,sha256\n"
+               "train,a.png,A1,1,00ff\n")
+    with pytest.raises(CorrectionError) as e:
+        AP.apply_corrections(root, fix, tmp_path / "new")
+    assert "train/a.png: the image's sha256 is not the exported one" in str(e.value)
+    # no image to hash (gone.png) or an unsafe one (esc.png, never read): not checked / refused
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value,sha256\n"
+               "train,gone.png,A1,1,00ff\n")
+    assert AP.apply_corrections(root, fix, tmp_path / "new").count("set") == 1
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value,sha256\n"
+               "train,esc.png,A1,1,00ff\n")
+    with pytest.raises(CorrectionError, match=r"esc\.png: unsafe path: resolves outside"):
+        AP.apply_corrections(root, fix, tmp_path / "new2")
+
+
+def test_apply_corrections_refusals(tmp_path):
+    root = _copy(tmp_path / "root", tmp_path / "secret.png")
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,action\ntrain,a.png,drop\n")
+    with pytest.raises(ConfigError) as e:
+        AP.apply_corrections(root, fix, tmp_path / "new", link="symlink")
+    assert str(e.value) == "unknown --link 'symlink'; choose hardlink, copy"
+    with pytest.raises(ConfigError, match="would write into the source dataset"):
+        AP.apply_corrections(root, fix, root / "data" / "x")
+    assert not (tmp_path / "new").exists()
