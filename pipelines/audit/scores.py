@@ -109,18 +109,13 @@ def image_scores(s: ScoredSplit, scope: str) -> dict[str, np.ndarray]:
         "n_reason_errors": wrong[:, N_ACTIONS:].sum(axis=1).astype(np.int16),
     }
     parts = {"": slice(None), "_actions": slice(0, N_ACTIONS), "_reasons": slice(N_ACTIONS, None)}
-    empty = s.n == 0
+    # (N, 25) arrays: an empty split gives empty columns of the same dtypes
     for metric, arr in (("u", sc.u), ("entropy", sc.entropy)):
         for suffix, sl in parts.items():
             sub = arr[:, sl]
-            out[f"{metric}_mean{suffix}"] = sub.mean(axis=1) if not empty else np.zeros(0)
-            out[f"{metric}_max{suffix}"] = sub.max(axis=1) if not empty else np.zeros(0)
+            out[f"{metric}_mean{suffix}"] = sub.mean(axis=1)
+            out[f"{metric}_max{suffix}"] = sub.max(axis=1)
     idx = list(SCOPES[scope])
-    if empty:
-        zeros = np.zeros(0)
-        out.update(expected_entropy_mean=zeros, mutual_info_mean=zeros, u_score=zeros,
-                   h_score=zeros, wrong=np.zeros(0, dtype=bool))
-        return out
     out["expected_entropy_mean"] = sc.expected_entropy.mean(axis=1)
     out["mutual_info_mean"] = sc.mutual_info.mean(axis=1)
     out["u_score"] = sc.u[:, idx].mean(axis=1)
