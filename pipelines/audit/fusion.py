@@ -100,7 +100,7 @@ def dynamics_error(confidence: np.ndarray,
                    temperature: float = DEFAULT_TEMPERATURE) -> np.ndarray:
     """``(N,)`` pooled ``1 − confidence`` over labels; NaN where a row was never recorded."""
     c = np.asarray(confidence, dtype=np.float64)
-    seen = np.isfinite(c).all(axis=1) if c.size else np.zeros(len(c), dtype=bool)
+    seen = np.isfinite(c).all(axis=1)  # (N,)
     out = np.full(len(c), np.nan)
     if seen.any():
         out[seen] = softmax_pool(1.0 - c[seen], temperature)
@@ -123,7 +123,7 @@ def gather_evidence(y: np.ndarray, p: np.ndarray, *, rule_violation: np.ndarray,
         same_rows: ``features`` are the reference rows (train itself).
         dyn_confidence: ``(N, 25)`` cartography confidence (NaN: not recorded), or None.
     """
-    lq = label_quality_error(y, p, temperature) if len(y) else np.zeros(0)
+    lq = label_quality_error(y, p, temperature)
     nb = None
     if (features is not None and ref_features is not None and ref_y is not None and len(y)
             and len(ref_y) > k + int(same_rows)):
@@ -153,7 +153,7 @@ def _available(ev: Evidence) -> np.ndarray:
     for f in FEATURES:
         v = ev.column(f)
         cols.append(np.zeros(ev.n, bool) if v is None else np.isfinite(np.asarray(v, float)))
-    return np.stack(cols, axis=1) if ev.n else np.zeros((0, len(FEATURES)), bool)
+    return np.stack(cols, axis=1)
 
 
 def choose_model(have: frozenset[str],
