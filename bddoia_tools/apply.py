@@ -470,9 +470,10 @@ def _image_entry(file_name: str) -> str:
     return (PurePosixPath(IMAGE_DIR_NAME) / file_name.replace("\\", "/")).as_posix()
 
 
-def _refuse_source_folders(root: Path, out: Path, images_dir: Path, ann_dir: Path) -> None:
-    """``out`` (and ``out/data``, resolved: it may be a symlink) must not be or lie in the
-    source's annotation or image folder, nor hold the source image folder."""
+def _refuse_source_folders(out: Path, images_dir: Path, ann_dir: Path) -> None:
+    """``out`` must not be the source's annotation or image folder, nor lie in the image
+    folder; ``out/data`` (resolved: it may be a symlink) must neither lie in the source image
+    folder nor hold it."""
     img_src, ann_src = Path(os.path.realpath(images_dir)), Path(os.path.realpath(ann_dir))
     out_r = Path(os.path.realpath(out))
     data_r = Path(os.path.realpath(out / IMAGE_DIR_NAME))
@@ -510,11 +511,11 @@ def apply_corrections(root: str | Path, corrections: str | Path, out: str | Path
     out = Path(out)
     ds = read_dataset(root)
     images_dir = ds.layout.images_dir
-    _refuse_source_folders(Path(root), out, images_dir, ds.layout.annotations_dir)
+    _refuse_source_folders(out, images_dir, ds.layout.annotations_dir)
     check_out(out, command=COMMAND, inputs=[corrections], force=force)
     fixes = read_corrections(corrections, label_map)
     with output_lock(out, COMMAND):
-        _refuse_source_folders(Path(root), out, images_dir, ds.layout.annotations_dir)
+        _refuse_source_folders(out, images_dir, ds.layout.annotations_dir)
         # an image whose name or source leads out of the image folder is never written
         unsafe = {r.key: why for r in ds.records if r.has_image_entry
                   and (why := outside_reason(images_dir, r.file_name.replace("\\", "/"),

@@ -546,23 +546,23 @@ def test_refuse_source_folders(tmp_path):
            "(its data/ resolves to {data}); choose a new folder (the source is never modified)")
     for out in (root, img, img / "sub", img / "data"):
         with pytest.raises(ConfigError) as e:
-            AP._refuse_source_folders(root, out, img, ann)
+            AP._refuse_source_folders(out, img, ann)
         assert str(e.value) == msg.format(out=out, data=out / "data")
     # an out whose data/ holds the image folder, or is a symlink into it
     other_img = tmp_path / "imgs"
     other_img.mkdir()
     with pytest.raises(ConfigError):
-        AP._refuse_source_folders(root, tmp_path / "o3", tmp_path / "o3" / "data" / "i", ann)
+        AP._refuse_source_folders(tmp_path / "o3", tmp_path / "o3" / "data" / "i", ann)
     out = tmp_path / "out"
     out.mkdir()
     (out / "data").symlink_to(img / "x", target_is_directory=True)
     with pytest.raises(ConfigError) as e:
-        AP._refuse_source_folders(root, out, img, ann)
+        AP._refuse_source_folders(out, img, ann)
     assert str(e.value) == msg.format(out=out, data=img / "x")
     # siblings are fine
     for ok in (tmp_path / "new", root.parent / "root2", tmp_path / "imgsx"):
-        AP._refuse_source_folders(root, ok, img, ann)
-    AP._refuse_source_folders(root, tmp_path / "o2", other_img, tmp_path / "ann")
+        AP._refuse_source_folders(ok, img, ann)
+    AP._refuse_source_folders(tmp_path / "o2", other_img, tmp_path / "ann")
 
 
 # ----------------------------------------------------------------------------- apply_corrections
