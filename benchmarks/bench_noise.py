@@ -419,7 +419,8 @@ def _write_pickle(dest: Path, obj: dict) -> None:
 
 def fit_folds_main(args) -> None:
     """``fit --folds K``: the out-of-fold evidence of every existing fit (skips existing); with
-    ``--retime-main``, the main run's training repeated beside it under the same load."""
+    ``--retime-main``, the main run's training repeated beside the fold trainings (right after
+    them, or later for a fit that has them), for their cost under the same load."""
     work = Path(args.work)
     for noise in args.noise.split(","):
         for seed in [int(s) for s in args.seeds.split(",")]:
@@ -443,6 +444,8 @@ def fit_folds_main(args) -> None:
             fit = pickle.loads(src.read_bytes())
             oof = fit_folds_dataset(fit, work / f"{noise}-{seed}", args.folds)
             oof.update(noise=noise, seed=seed)
+            if args.retime_main:  # right after the fold trainings, under the same load
+                oof["seconds_main_rerun"] = retime_main_run(work / f"{noise}-{seed}")
             _write_pickle(dest, oof)
             sf = oof["seconds_folds"]
             print(f"{noise} seed {seed} --folds {args.folds}: fold trainings "
