@@ -683,3 +683,201 @@ def test_apply_corrections_refusals(tmp_path):
     with pytest.raises(ConfigError, match="would write into the source dataset"):
         AP.apply_corrections(root, fix, root / "data" / "x")
     assert not (tmp_path / "new").exists()
+
+
+def test_labelstudio_controls_ranges_and_shapes(tmp_path):
+    odd = tmp_path / "a: b"
+    odd.mkdir()
+    ok = {"split": "val", "file_name": "a.jpg"}
+    p = odd / "ls.json"
+
+    def fails(doc) -> str:
+        p.write_text(json.dumps(doc), encoding="utf-8")
+        with pytest.raises(CorrectionError) as e:
+            read_labelstudio_corrections(p)
+        return str(e.value).replace(str(p), "P")
+
+    assert fails([_task(ok, _ann(_choice(7, "x")))]) == (
+        "P: results from controls that `bddoia export` did not make: '7' (task 0); its project "
+        "has only 'actions', 'explanations', 'review' — export from the project made by "
+        "`bddoia export --to labelstudio`")
+    assert fails([_task({"split": "dev", "file_name": "a.jpg"})]) == (
+        "P: task 0: split 'dev' is not one of train, val, test")
+    assert fails([["file_name"]]) == (
+        "P: task 0: no data.split / data.file_name; this task was not made by `bddoia export "
+        "--to labelstudio`")
+    # the first action and the first explanation are in range; the first explanation is not
+    # an action, the last action not an explanation
+    assert fails([_task(ok, _ann(_choice("actions", "traffic light is green")))]).startswith(
+        "P: task 0 (val/a.jpg): choice 'traffic light is green' of 'actions' is not a label")
+    assert fails([_task(ok, _ann(_choice("explanations", "right")))]).startswith(
+        "P: task 0 (val/a.jpg): choice 'right' of 'explanations' is not a label")
+    p.write_text(json.dumps([
+        {**_task({**ok, "sha256": "CD"}, _ann(
+            {"from_name": "explanations", "type": "textarea", "value": {"text": ["x"]}},
+            _choice("actions", "forward"), _choice("explanations", "traffic light is green"))),
+         "file_name": "top-level too"},
+        _task({**ok, "file_name": "d.jpg", "sha256": "EF"}, _ann(_choice("review", "drop this image")))]))
+    out = read_labelstudio_corrections(p)
+    assert [(c.file_name, c.label, c.value, c.sha256) for c in out if c.value or c.action == "drop"
+            ] == [("a.jpg", 0, 1, "cd"), ("a.jpg", 4, 1, "cd"), ("d.jpg", None, None, "ef")]
+    assert len(out) == 26
+
+
+def test_labelstudio_reads_a_bounded_number_of_bytes(tmp_path, monkeypatch):
+    p = _ls(tmp_path, [])
+    asked = []
+    real_open = Path.open
+
+    def spy_open(self, *a, **kw):
+        f = real_open(self, *a, **kw)
+        real_read = f.read
+
+        class Spy:
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                f.close()
+
+            def read(self, *n):
+                asked.append(n)
+                return real_read(*n)
+
+        return Spy()
+
+    monkeypatch.setattr(Path, "open", spy_open)
+    assert AP._load_labelstudio(p) == []
+    assert asked == [(AP.MAX_LS_BYTES + 1,)]
+
+
+def _copy2(root: Path, outside: Path) -> Path:
+    """train: a.png, sub\\c.png (a Windows-style name), gone1/gone2.png (no image), out\\x.png
+    (data/out a symlink leading out); val: b.png; test: one invalid record only."""
+    from bddoia_tools.oia_format import write_raw_split
+
+    (root / "data" / "sub").mkdir(parents=True)
+    for name in ("a.png", "b.png", "sub/c.png"):
+        (root / "data" / name).write_bytes(name.encode())
+    outside.mkdir()
+    (outside / "x.png").write_bytes(b"secret")
+    (root / "data" / "out").symlink_to(outside, target_is_directory=True)
+    names = ["a.png", "sub\\c.png", "gone1.png", "gone2.png", "out\\x.png"]
+    write_raw_split(root, "train", [{"id": i, "file_name": n} for i, n in enumerate(names)],
+                    [{"id": i, "category": [1, 0, 0, 0]} for i in range(len(names))],
+                    [{"reason": R1, "file_name": n} for n in names])
+    write_raw_split(root, "val", [{"id": 0, "file_name": "b.png"}],
+                    [{"id": 0, "category": [0, 1, 0, 0]}], [{"reason": R1, "file_name": "b.png"}])
+    write_raw_split(root, "test", [{"id": 0, "file_name": "t.png"}],
+                    [{"id": 0, "category": [0, 1, 0]}], [{"reason": R1, "file_name": "t.png"}])
+    return root
+
+
+def test_apply_corrections_windows_names_missing_images_and_empty_splits(tmp_path, monkeypatch):
+    import hashlib
+    import random
+
+    root = _copy2(tmp_path / "root", tmp_path / "outside")
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\ntrain,a.png,A0,1\n")
+    out = tmp_path / "new"
+    locks = []
+    real_write_split = AP.write_split
+
+    def spy(*a, **kw):
+        locks.append(json.loads((Path(a[0]) / ".bddoia.lock").read_text())["command"])
+        return real_write_split(*a, **kw)
+
+    monkeypatch.setattr(AP, "write_split", spy)
+    res = AP.apply_corrections(root, fix, out)
+    assert locks == ["apply", "apply", "apply"]
+    assert res.written == {"train": 4, "val": 1, "test": 0}
+    assert res.linked == {"hardlink": 3, "missing": 2}
+    assert 0 < res.seconds < 600
+    assert (out / "data" / "sub" / "c.png").read_bytes() == b"sub/c.png"
+    assert [(e["file_name"], e["change"]) for e in res.changes] == [
+        ("out\\x.png", "not_written"), ("t.png", "not_written")]
+    assert res.changes[0]["source"] == (
+        f"train_25k_images_actions.json:images[4] (unsafe path: resolves outside {root / 'data'}"
+        f" (to {tmp_path / 'outside' / 'x.png'}): never written)")
+    # no change: the change log is its header alone
+    assert (out / "changes.csv").read_text() == ("split,file_name,change,label,old,new,source\n"
+                                                 "train,out\\x.png,not_written,,,,"
+                                                 f"{res.changes[0]['source']}\n"
+                                                 f"test,t.png,not_written,,,,{res.changes[1]['source']}\n")
+    assert json.loads((out / "test_25k_images_actions.json").read_text()) == {
+        "images": [], "annotations": []}
+    # the reason rows in the order write_split's seed 0 gives
+    rows = [{"reason": R1, "file_name": n} for n in ("a.png", "sub\\c.png", "gone1.png",
+                                                      "gone2.png")]
+    random.Random(0).shuffle(rows)
+    assert json.loads((out / "train_25k_images_reasons.json").read_text()) == rows
+    # a correction for the Windows-style name is checked against its image's sha256
+    bad = _csv(tmp_path / "bad.csv", "split,file_name,label,value,sha256\n"
+               "train,sub\\c.png,A1,1,00\n")
+    with pytest.raises(CorrectionError, match="the image's sha256 is not the exported one"):
+        AP.apply_corrections(root, bad, tmp_path / "new2")
+    good = _csv(tmp_path / "good.csv", "split,file_name,label,value,sha256\n"
+                f"train,sub\\c.png,A1,1,{hashlib.sha256(b'sub/c.png').hexdigest()}\n")
+    assert AP.apply_corrections(root, good, tmp_path / "new3").count("set") == 1
+
+
+def test_apply_corrections_empty_change_log(tmp_path):
+    root = tmp_path / "root"
+    (root / "data").mkdir(parents=True)
+    (root / "data" / "a.png").write_bytes(b"a")
+    from bddoia_tools.oia_format import write_raw_split
+
+    write_raw_split(root, "val", [{"id": 0, "file_name": "a.png"}],
+                    [{"id": 0, "category": [0, 1, 0, 0]}], [{"reason": R1, "file_name": "a.png"}])
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\nval,a.png,A1,1\n")
+    res = AP.apply_corrections(root, fix, tmp_path / "new")
+    assert res.changes == [] and res.written == {"val": 1}
+    assert (tmp_path / "new" / "changes.csv").read_text() == (
+        "split,file_name,change,label,old,new,source\n")
+    assert list(pd.read_parquet(tmp_path / "new" / "changes.parquet").columns) == list(CHANGE_COLUMNS)
+
+
+def test_apply_corrections_force_and_out_checks(tmp_path):
+    from bddoia_tools.errors import OutputExistsError
+    from bddoia_tools.safe_paths import UnsafePathError
+
+    root = _copy(tmp_path / "root", tmp_path / "secret.png")
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\ntrain,a.png,A1,1\n")
+    out = tmp_path / "new"
+    AP.apply_corrections(root, fix, out)
+    with pytest.raises(OutputExistsError, match="pass --force"):
+        AP.apply_corrections(root, fix, out)  # force defaults to False
+    user = tmp_path / "u"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    AP.apply_corrections(root, fix, user, force=True)  # writes beside a user's file
+    assert (user / "notes.txt").read_text() == "mine"
+    inside = tmp_path / "holds"
+    inside.mkdir()
+    fix_in = _csv(inside / "fix.csv", "split,file_name,label,value\ntrain,a.png,A1,1\n")
+    with pytest.raises(OutputExistsError) as e:
+        AP.apply_corrections(root, fix_in, inside, force=True)
+    assert str(e.value) == (f"{inside} contains an input of `bddoia apply` ({fix_in}); writing "
+                            "there could overwrite or delete it — choose another --out")
+    sym = tmp_path / "sym"
+    sym.mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    (sym / "data").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    with pytest.raises(UnsafePathError) as e:
+        AP.apply_corrections(root, fix, sym, force=True)
+    assert str(e.value) == (f"`bddoia apply` output {sym}: entry 'data/a.png' resolves outside "
+                            f"{sym} (to {tmp_path / 'elsewhere' / 'a.png'}); it is never followed"
+                            " — replace that symlinked folder by a real one")
+    assert list((tmp_path / "elsewhere").iterdir()) == []
+
+
+def test_apply_corrections_uses_the_label_map(tmp_path):
+    from bddoia_tools.labels import Label, LabelMap
+
+    root = _copy(tmp_path / "root", tmp_path / "secret.png")
+    lm = LabelMap(tuple(Label(i, f"X{i}", lab.name, lab.group)
+                        for i, lab in enumerate(DEFAULT_LABEL_MAP.labels)), flip_pairs=(),
+                  source="t")
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\ntrain,a.png,X1,1\n")
+    res = AP.apply_corrections(root, fix, tmp_path / "new", label_map=lm)
+    assert [(e["label"], e["new"]) for e in res.changes if e["change"] == "set"] == [("X1", 1)]
