@@ -83,10 +83,12 @@ def _planted():
     """Six images of one split, each raising one kind (scope: the four actions).
 
     - img0 likely mislabeled: m = P(θ on the other side of 1/2) is 1 − 0.5^19 on A1, 0.875 on R7,
-      0.75 on R5, 0.6875 on R2, exactly 0.5 on R9 (Beta(2, 2): not past 1/2) and, from the
+      0.820 on R2 (Beta(12, 8): p 0.6 is nearer its annotation than R5's 2/3), 0.75 on R5, exactly
+      0.5 on R9 (Beta(2, 2): not past 1/2) and, from the
       training dynamics (confidence 0 on A3, blended half and half), 0.5 + 0.5^20 on A3;
     - img1 inherently ambiguous: u 0.125 on every action, H 1, 1, 0.989, 0.954 bits on A0, A2,
-      A3, A1; its recorded E[H] (0.3, 0.2, 0.35, 0.1) replaces the model's;
+      A3, A1; its recorded E[H] (0.3, 0.35, 0.1 on A0, A2, A3) replaces the model's, A1 has
+      none recorded (the model's E[H], 0.9, is the largest);
     - img2 model does not know: u 1, 1, 0.5, 2/3 on A0-A3 (u_score 0.79);
     - img3 model does not know at the threshold: u exactly 0.5 on every action;
     - img4 a duplicate conflict on A0, A1, R2 and R4 (p[R2] 0.3, the rest confident);
@@ -100,7 +102,7 @@ def _planted():
     y[4, IDX["A0"]] = 1
     y[5, [IDX[c] for c in ("R3", "R5", "R6", "R8")]] = 1
     alpha, beta = _confident(y)
-    for i, code, a, b in [(0, "A1", 1, 19), (0, "R2", 3, 2), (0, "R5", 2, 1), (0, "R7", 1, 3),
+    for i, code, a, b in [(0, "A1", 1, 19), (0, "R2", 12, 8), (0, "R5", 2, 1), (0, "R7", 1, 3),
                           (0, "R9", 2, 2),
                           (1, "A0", 8, 8), (1, "A2", 8, 8), (1, "A3", 7, 9), (1, "A1", 6, 10),
                           (2, "A0", 1, 1), (2, "A1", 1, 1), (2, "A2", 2, 2), (2, "A3", 1.5, 1.5),
@@ -111,7 +113,7 @@ def _planted():
     conf = np.full((n, N_LABELS), np.nan)
     conf[0, IDX["A3"]] = 0.0
     eh = np.full((n, N_LABELS), np.nan)
-    eh[1, :4] = [0.3, 0.2, 0.35, 0.1]
+    eh[1, :4] = [0.3, np.nan, 0.35, 0.1]
     nan = np.full((n, N_LABELS), np.nan)
     dyn = Dynamics(conf, nan, nan, nan, eh, np.zeros(n, np.int64))
     return replace(s, fold=np.array([-1, 0, 1, 2, 3, 4], np.int16), dynamics=dyn)
@@ -186,8 +188,9 @@ def test_every_kind_exact_rows_folds_and_flags():
 
     _same_rows(rows, [
         _row(0, KIND_LIKELY_MISLABELED, float(softmax_pool(m[:1], 0.2)[0]),
-             ["A1", "R7", "R5", "R2", "A3"], ctx(0, ["A1", "R7", "R5"]), None),
-        _row(1, KIND_INHERENTLY_AMBIGUOUS, 0.35, ["A0", "A2", "A3", "A1"],
+             ["A1", "R7", "R2", "R5", "A3"], ctx(0, ["A1", "R7", "R2"]), None),
+        _row(1, KIND_INHERENTLY_AMBIGUOUS, sc.expected_entropy[1, IDX["A1"]],
+             ["A0", "A2", "A3", "A1"],
              f"h_score={img['h_score'][1]:.3f} bits >= 0.600 with u_score="
              f"{img['u_score'][1]:.3f} < 0.500; " + "; ".join(eh(c) for c in ("A0", "A2", "A3")),
              0),
@@ -204,6 +207,7 @@ def test_every_kind_exact_rows_folds_and_flags():
              "; ".join(rv(k) for k in (1, 0, 2)), 4),
     ])
     assert img["u_score"][3] == 0.5 and sup[1] > sup[0] > sup[2] > sup[3]
+    assert 0.35 < sc.expected_entropy[1, IDX["A1"]] < 1.0
 
     # without a rule table, the clean step's inconsistent_labels flags stand in (score 0.5)
     rows, _, _ = A.find_ambiguity(s, img, U_THR, H_THR, scope="actions",
@@ -221,7 +225,9 @@ def test_fused_rows_carry_the_fused_score_and_evidence():
     img = A.image_scores(s, "actions")
     score = np.array([0.6, 0.5, 0.2, 0.1, 0.7, 0.3])
     fused = A.Fused(score, [f"evidence {i}" for i in range(6)], np.zeros(6, np.int64))
-    rows, lm, _ = A.find_ambiguity(s, img, U_THR, H_THR, scope="actions", fused=fused)
+    # the blended dynamics put img0's A3 past 1/2 (m), but p there agrees with the annotation
+    rows, lm, _ = A.find_ambiguity(s, img, U_THR, H_THR, scope="actions", fused=fused,
+                                   dynamics_weight=0.5)
     # at the default threshold 1/2, a score of exactly 1/2 is in
     assert lm.tolist() == [True, True, False, False, True, False]
     got = [(r["file_name"], r["kind"], r["labels"], r["score"], r["review_score"], r["evidence"])
@@ -233,7 +239,7 @@ def test_fused_rows_carry_the_fused_score_and_evidence():
         ("img1", KIND_LIKELY_MISLABELED, ["A0"], 0.5, 0.5, "evidence 1"),
         ("img4", KIND_LIKELY_MISLABELED, ["R2"], 0.7, 0.7, "evidence 4"),
         ("img1", KIND_INHERENTLY_AMBIGUOUS, ["A0", "A2", "A3", "A1"],
-         0.35, 0.5, "evidence 1"),
+         s.scores.expected_entropy[1, IDX["A1"]], 0.5, "evidence 1"),
         ("img2", KIND_MODEL_DOES_NOT_KNOW, ["A0", "A1", "A3", "A2"],
          pytest.approx(img["u_score"][2]), 0.2, "evidence 2"),
         ("img3", KIND_MODEL_DOES_NOT_KNOW, ["A0", "A1", "A2", "A3"], 0.5, 0.1, "evidence 3"),
@@ -316,7 +322,7 @@ def test_inconsistent_label_flags_exact():
         "issues": [["duplicate"], None, ["duplicate", code], [code]],
         "details": [["duplicate: R7"], None,
                     ["duplicate: R9", f"{code}: breaks rule R3 => A1",
-                     f"{code}: breaks rule R3 => A1 and R12 => A2"], None],
+                     f"{code}: breaks rule R12 => A2"], None],
     })
     assert A.inconsistent_label_flags(m) == {("val", "a.jpg"): ("R3", "A1", "R12", "A2"),
                                              ("train", "d.jpg"): ()}
@@ -350,3 +356,61 @@ def test_ambiguity_table_order_ties_and_schema():
     assert got == [(1, 1, "train", "d"), (2, 2, "train", "c"),
                    (3, 2, "train", "a"), (4, 3, "train", "b"), (5, 4, "val", "a"),
                    (6, 5, "test", "a"), (7, 6, "zz", "a"), (8, 1, "train", "e")]
+
+
+def test_likely_mislabeled_at_the_float_tie_bound_and_ties_in_index_order():
+    """m past 1/2 means more than 0.5 + 1e-9; with the dynamics weighted fully, m = 1 − c
+    exactly, so a mass can sit at the bound or just inside it. Labels of equal m (or p) are
+    listed in label order, also where an unstable sort would reorder them (5 ties in 25)."""
+    from bddoia_tools.pipelines.dynamics import Dynamics
+
+    y = np.zeros((3, N_LABELS), np.int8)
+    alpha, beta = _confident(y)
+    ties = [IDX[c] for c in ("R1", "R5", "R7", "R10")]
+    alpha[2, ties], beta[2, ties] = 2.0, 1.0  # m 0.75, p 2/3 on each
+    alpha[2, IDX["A2"]], beta[2, IDX["A2"]] = 19.0, 1.0  # m and p 0.95 on A2
+    s = A.score_split("train", ["u0", "u1", "u2"], y, alpha, beta)
+    bound = 0.5 + 1e-9
+    conf = np.full((3, N_LABELS), np.nan)
+    conf[0, IDX["A0"]] = 0.1  # m 0.9: flags u0
+    conf[0, IDX["A1"]] = 1.0 - (0.5 + 5e-10)  # inside the bound: not named
+    conf[1, IDX["A0"]] = 1.0 - bound  # at the bound: u1 is not flagged
+    nan = np.full((3, N_LABELS), np.nan)
+    s = replace(s, dynamics=Dynamics(conf, nan, nan, nan, nan, np.zeros(3, np.int64)))
+    assert 1.0 - conf[1, IDX["A0"]] == bound
+    img = A.image_scores(s, "actions")
+    rows, lm, _ = A.find_ambiguity(s, img, 0.99, 10.0, scope="actions", dynamics_weight=1.0)
+    assert lm.tolist() == [True, False, True]
+    assert [(r["file_name"], r["labels"]) for r in rows] == [
+        ("u0", ["A0"]), ("u2", ["A2", "R1", "R5", "R7", "R10"])]
+    fused = A.Fused(np.array([0.0, 0.0, 0.9]), ["", "", "e"], np.zeros(3, np.int64))
+    rows, _, _ = A.find_ambiguity(s, img, 0.99, 10.0, scope="actions", fused=fused)
+    assert [(r["file_name"], r["labels"]) for r in rows] == [
+        ("u2", ["A2", "R1", "R5", "R7", "R10"])]
+
+
+def test_duplicate_conflict_with_three_members_names_them_all():
+    s = _planted()
+    c = {("train", "img4"): A.DuplicateConflict("train", "img4", ("R2",),
+                                                ("val/a.jpg", "val/b.jpg", "val/c.jpg"))}
+    rows, _, _ = A.find_ambiguity(s, A.image_scores(s, "actions"), U_THR, H_THR,
+                                  scope="actions", conflicts=c)
+    dup = [r["detail"] for r in rows if r["kind"] == KIND_DUPLICATE_LABEL_CONFLICT]
+    assert dup == [f"differs from val/a.jpg, val/b.jpg, val/c.jpg; {_lab(s, 4, 'R2')}"]
+
+
+def test_broken_rules_of_equal_support_keep_the_rule_order():
+    """20 rules R0..R19 => A0, all broken: R1 and R4 (confidence 0.95) first, then the 18 of
+    equal support (confidence 0.9) in rule order (an unstable sort reorders this run)."""
+    y = np.zeros((1, N_LABELS), np.int8)
+    reasons = [f"R{k}" for k in range(20)]
+    y[0, [IDX[c] for c in reasons]] = 1
+    alpha, beta = _confident(y)
+    s = A.score_split("train", ["r"], y, alpha, beta)
+    rules = [A.Rule(c, "A0", 0.95 if c in ("R1", "R4") else 0.9) for c in reasons]
+    rows, _, _ = A.find_ambiguity(s, A.image_scores(s, "actions"), 0.99, 10.0, scope="actions",
+                                  rules=rules)
+    (row,) = rows
+    rest = [c for c in reasons if c not in ("R1", "R4")]
+    assert row["labels"] == ["R1", "A0", "R4", *rest]
+    assert row["detail"].startswith("R1=1 but A0=0") and "; R0=1 but A0=0" in row["detail"]
