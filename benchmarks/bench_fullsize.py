@@ -26,6 +26,9 @@ the README's CPU model (random init: the time does not depend on the weights): i
 makes every grid variant from the image resized to the model's input, against the same grid
 applied to the decoded 1280x720 image before the resize (:func:`full_image_variant_scores`),
 alternating in one run; it prints both, their ratio and how far the two paths' u differ.
+``--audit-paths`` runs the audit of a finished recipe run in ``--work`` twice in this process,
+with the scorer and with :func:`full_image_variant_scores`, and prints each one's CPU time and
+how far their augmentation tables differ.
 ``--amp-steps`` only times training steps (forward, float32 objective, backward, Adam) of that
 model at batch 4, float32 against ``train --amp``'s autocast on this machine's CPU.
 
@@ -34,6 +37,7 @@ Linux only (/proc). Example:
     nice -n 10 python benchmarks/bench_fullsize.py --scale 1 --work /tmp/full --json full.json
     python benchmarks/bench_fullsize.py --user-view --work /tmp/uv
     nice -n 10 python benchmarks/bench_fullsize.py --variants 128 --work /tmp/var
+    nice -n 10 python benchmarks/bench_fullsize.py --audit-paths --work /tmp/full05
     nice -n 10 python benchmarks/bench_fullsize.py --amp-steps --work /tmp/amp
 """
 
@@ -376,6 +380,48 @@ def variant_speed(work: Path, n: int, log, repeats: int = 3, batch: int = 32) ->
     return res
 
 
+def audit_paths(work: Path, log) -> dict:
+    """The audit of the recipe run in ``work`` (its ``runs/p1/best.pt`` on ``out/splits``), once
+    with the augmentation search's scorer and once with :func:`full_image_variant_scores`
+    in its place: wall and CPU seconds of each whole audit, and how often the two chose the
+    same variant (and how far their u_after differ)."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from bddoia_tools.pipelines import audit as A
+    from bddoia_tools.pipelines.audit.scorer import CheckpointModel, ModelVariantScorer
+
+    res: dict = {}
+    tables = {}
+    for name in ("resize first", "original"):
+        out = work / f"audit_{name.replace(' ', '_')}"
+        shutil.rmtree(out, ignore_errors=True)
+        cfg = A.AuditConfig(checkpoint=work / "runs" / "p1" / "best.pt",
+                            splits_dir=work / "out" / "splits", out=out)
+        ckpt = CheckpointModel(cfg)
+
+        def factory(split, df, pred, cfg=cfg, ckpt=ckpt, name=name):
+            sc = ModelVariantScorer.from_checkpoint(cfg, df, pred, ckpt)
+            return sc if name == "resize first" else (
+                lambda rows, grid: full_image_variant_scores(sc, rows, grid))
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        A.run_audit(cfg, scorer_factory=factory)
+        res[name] = {"wall_s": round(time.perf_counter() - t0, 1),
+                     "cpu_s": round(time.process_time() - c0, 1)}
+        tables[name] = pq.read_table(out / "augmentation_candidates").to_pandas()
+        log(f"audit with {name}: {json.dumps(res[name])}")
+    new, old = tables["resize first"], tables["original"]
+    res["searched"] = len(new)
+    res["same_variant"] = int(((new["transform"] == old["transform"])
+                               & (new["params"] == old["params"])).sum())
+    res["max_abs_du_after"] = float(np.abs(new["u_after"] - old["u_after"]).max())
+    res["cpu_ratio"] = round(res["original"]["cpu_s"] / res["resize first"]["cpu_s"], 2)
+    log("audit paths: " + json.dumps(res))
+    return res
+
+
 def amp_speed(log, steps: int = 10, repeats: int = 3, batch: int = 4) -> dict:
     """CPU seconds per training step of the README's CPU model (``tiny`` at 320x184, 20 boxes
     per image, one torch thread), float32 against :class:`MixedPrecision` on the CPU, after 3
@@ -443,6 +489,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", type=int, metavar="N", default=0,
                     help="only time the augmentation search's variant scoring on N synthetic "
                     "1280x720 images, resize-first against the original-size transforms")
+    ap.add_argument("--audit-paths", action="store_true",
+                    help="only run the audit of the recipe run in --work with the scorer and with "
+                    "the original-size variants, and compare")
     ap.add_argument("--amp-steps", action="store_true",
                     help="only time training steps of the README's CPU model, float32 against "
                     "train --amp's autocast on this CPU")
@@ -460,8 +509,9 @@ def main(argv: list[str] | None = None) -> int:
         logf.write(msg + "\n")
         logf.flush()
 
-    if a.variants or a.amp_steps:
-        res = variant_speed(w, a.variants, log) if a.variants else amp_speed(log)
+    if a.variants or a.amp_steps or a.audit_paths:
+        res = (variant_speed(w, a.variants, log) if a.variants
+               else audit_paths(w, log) if a.audit_paths else amp_speed(log))
         if a.json:
             a.json.write_text(json.dumps(res, indent=1))
         return 0
