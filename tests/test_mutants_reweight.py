@@ -39,6 +39,18 @@ def test_normalise_weights_floor_one_weight_and_none():
     assert empty.dtype == np.float64 and empty.shape == (0,)
 
 
+@pytest.mark.parametrize(("raw", "lo", "hi", "want"), [
+    # the cap holds most of the mass: a fixed-point rescaling only creeps towards mean 1 here
+    ([100.0, 1.0], 0.01, 1.9, [1.9, 0.1]),
+    # both bounds at once: 50 -> 3, 0.001 -> 0.2, the rest share 6 - 3.2 = 2.8 as 1:2:3:4
+    ([1.0, 2.0, 3.0, 4.0, 50.0, 0.001], 0.2, 3.0, [0.28, 0.56, 0.84, 1.12, 3.0, 0.2]),
+])
+def test_normalise_weights_is_exact_when_the_clip_binds(raw, lo, hi, want):
+    w = normalise_weights(np.array(raw), lo, hi)
+    np.testing.assert_allclose(w, want, rtol=1e-12)
+    assert w.mean() == pytest.approx(1.0, abs=1e-12)
+
+
 def test_reweight_floors_a_small_weight_at_weight_min():
     rules = AuditRules(weight_high_entropy=0.01, weight_min=0.5)
     w, rule = reweight([True, False, False, False], [True, False, False, False],
