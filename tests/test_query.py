@@ -257,7 +257,8 @@ def test_query_never_imports_torch(audit_dir):
             "try:\n    main()\nexcept SystemExit:\n    pass\n"
             "assert 'torch' not in sys.modules, 'torch imported'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       env={**os.environ, "PYTHONPATH": str(Path(__file__).parent)})
+                       env={**os.environ, "PYTHONPATH": str(Path(__file__).parent)},
+                       cwd=audit_dir)  # not the checkout: its bddoia_tools/ would shadow an install
     assert r.returncode == 0, r.stderr
     assert "one" in r.stdout
 
