@@ -21,16 +21,16 @@ from bddoia_tools.pipelines.noise_scores import mislabel_label_scores
 
 def normalise_weights(raw: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """Scale ``raw`` (> 0) to mean 1, clipped to ``[lo, hi]``: ``clip(c·raw, lo, hi)`` with the
-    one scale c that gives mean 1 (exact for ``lo <= 1 <= hi``; otherwise all weights end at the
-    bound on the side of 1). Returns float64."""
+    one scale c that gives mean 1 (to float precision for ``lo <= 1 <= hi``; otherwise all
+    weights end at the bound on the side of 1). Returns float64."""
     w = np.asarray(raw, dtype=np.float64)
     if w.size == 0:
         return w
     w = w / w.mean()
     if w.min() >= lo and w.max() <= hi:
         return w
-    # the mean of clip(c·w) rises with c from lo (c_lo: all at lo) to hi (c_hi: all at hi);
-    # bisect for where it crosses 1, then solve the scale of the unclipped weights exactly
+    # the mean of clip(c·w) rises with c from lo (c_lo: all at lo) to hi (c_hi: all at hi):
+    # bisect for where it crosses 1 (100 halvings reach the float resolution of c)
     c_lo, c_hi = lo / w.max(), hi / w.min()
     for _ in range(100):
         c = 0.5 * (c_lo + c_hi)
@@ -38,10 +38,6 @@ def normalise_weights(raw: np.ndarray, lo: float, hi: float) -> np.ndarray:
             c_lo = c
         else:
             c_hi = c
-    at_lo, at_hi = c_hi * w <= lo, c_hi * w >= hi
-    free = ~(at_lo | at_hi)
-    if free.any():
-        c_hi = (w.size - lo * at_lo.sum() - hi * at_hi.sum()) / w[free].sum()
     return np.clip(c_hi * w, lo, hi)
 
 
