@@ -97,7 +97,8 @@ def test_bounded_index_equals_its_rule_on_crowded_buckets(max_per_image):
 
 def test_bounded_index_with_small_caps_and_wide_keys_equals_its_rule():
     h = clusters(5, 3, 30, 3)
-    for key_bits, cap, factor, seed in ((16, 2, 3, 1), (21, 3, 2, 2)):  # direct / sorted lookup
+    # direct / sorted lookup; 13 bits: 4 chunks, 12 bits left over
+    for key_bits, cap, factor, seed in ((16, 2, 3, 1), (21, 3, 2, 2), (13, 2, 2, 3)):
         got = bounded_candidate_pairs(h, 5, 3, key_bits=key_bits, n_perms=2, bucket_cap=cap,
                                       seed=seed, exact_factor=factor, block=37)
         assert pairs_of(got) == reference_bounded(h, 5, 3, key_bits, 2, cap, seed, factor)
