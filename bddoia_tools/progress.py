@@ -35,8 +35,9 @@ from bddoia_tools.errors import OutputError, describe_os_error
 T = TypeVar("T")
 
 LOGGER = "bddoia"
-#: seconds between two plain progress lines when stderr is not a terminal
-PLAIN_INTERVAL_S = 30.0
+#: seconds between two plain progress lines when stderr is not a terminal: a line comes at
+#: least every 30 s while a loop's items take under 10 s each
+PLAIN_INTERVAL_S = 20.0
 _HANDLER_TAG = "_bddoia_handler"
 _state = {"quiet": False}  # set by configure_logging: --quiet also hides bars
 

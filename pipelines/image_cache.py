@@ -122,12 +122,25 @@ class ImageCache:
         def decode(i: int) -> np.ndarray:
             return resize(read_image(files[i]), self.size)
 
-        starts = range(0, len(todo), chunk)
         with ThreadPoolExecutor(max(1, workers)) as ex:  # cv2 releases the GIL while decoding
-            for s in progress(starts, total=len(starts), desc=desc, unit="chunk"):
-                part = todo[s : s + chunk]
-                imgs = list(ex.map(decode, part))
-                self.store.add([keys[i] for i in part], {"image": np.stack(imgs)})
+
+            def decoded():  # (row, image) in order, a chunk's decodes in flight at a time
+                for s in range(0, len(todo), chunk):
+                    part = todo[s : s + chunk]
+                    yield from zip(part, ex.map(decode, part), strict=True)
+
+            rows: list[int] = []
+            imgs: list[np.ndarray] = []
+            # counted per image, so a progress line comes within an interval however large
+            # a chunk is; stored a chunk at a time
+            for i, img in progress(decoded(), total=len(todo), desc=desc, unit="img"):
+                rows.append(i)
+                imgs.append(img)
+                if len(rows) == chunk:
+                    self.store.add([keys[r] for r in rows], {"image": np.stack(imgs)})
+                    rows, imgs = [], []
+            if rows:
+                self.store.add([keys[r] for r in rows], {"image": np.stack(imgs)})
         return {"decoded": len(todo), "reused": len(idx) - len(todo),
                 "seconds": time.perf_counter() - t0}
 

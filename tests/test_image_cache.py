@@ -56,6 +56,34 @@ def test_fill_decodes_once_and_gives_the_decoded_pixels(toy, tmp_path):
     assert item_key("ab" * 32, (48, 32)) != item_key("ab" * 32, (32, 48))
 
 
+def test_fill_counts_images_not_chunks_and_stores_across_chunk_ends(toy, tmp_path, monkeypatch):
+    # a chunk of 5 images: the progress counts the 24 images (a line can come within its
+    # interval however large a chunk is), and the last, partial chunk is stored too
+    from bddoia_tools.pipelines import image_cache as IC
+
+    monkeypatch.setattr(IC, "CHUNK_BYTES", 5 * SIZE[0] * SIZE[1] * 3)
+    seen = []
+
+    def counting(it, total=None, desc="", unit="it", **kw):
+        seen.append((total, unit))
+        n = 0
+        for x in it:
+            n += 1
+            yield x
+        seen.append(n)
+
+    monkeypatch.setattr(IC, "progress", counting)
+    data = load_split(toy, "train")
+    cache = ImageCache(tmp_path / "c", SIZE)
+    shas = list(data.table["sha256"])
+    assert cache.fill(_files(data), shas)["decoded"] == 24
+    assert seen == [(24, "img"), 24]
+    assert len(list(cache.dir.glob("shard-*.image.npy"))) == 5  # 5 + 5 + 5 + 5 + 4
+    imgs = cache.images(shas)
+    for i in (0, 4, 5, 19, 20, 23):
+        np.testing.assert_array_equal(imgs[i], resize(read_image(data.image_file(i)), SIZE))
+
+
 def test_duplicate_hashes_decode_once_and_missing_hashes_are_never_cached(toy, tmp_path):
     data = load_split(toy, "train")
     shas = list(data.table["sha256"])[:6]
