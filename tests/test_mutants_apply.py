@@ -881,3 +881,49 @@ def test_apply_corrections_uses_the_label_map(tmp_path):
     fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\ntrain,a.png,X1,1\n")
     res = AP.apply_corrections(root, fix, tmp_path / "new", label_map=lm)
     assert [(e["label"], e["new"]) for e in res.changes if e["change"] == "set"] == [("X1", 1)]
+
+
+def test_table_corrections_more_cells(tmp_path):
+    p = _csv(tmp_path / "c.csv", "split,file_name,label,value,action,sha256\n"
+             "val,a.jpg,A1,1,  ,\n"
+             "val,b.jpg,,,drop,AB\n")
+    assert read_table_corrections(p) == [
+        Correction("val", "a.jpg", "set", 1, 1, f"{p}: row 1 (line 2)", None),
+        Correction("val", "b.jpg", "drop", None, None, f"{p}: row 2 (line 3)", "ab")]
+    for row, msg in (("dev,a.jpg,A1,1,,", "split 'dev' is not one of train, val, test"),
+                     ("val,a.jpg,Q1,1,,", "unknown label 'Q1'; use a code (A0..A3, R0..R20) "
+                      "or a label name such as 'stop'")):
+        p.write_text(f"split,file_name,label,value,action,sha256\n{row}\n")
+        with pytest.raises(CorrectionError) as e:
+            read_table_corrections(p)
+        assert str(e.value) == f"{p}: row 1 (line 2): {msg}"
+
+
+def test_plan_changes_goes_on_after_a_drop():
+    recs = [rec("val", "a.jpg"), rec("val", "b.jpg")]
+    out, log = plan_changes(recs, [_c("val", "a.jpg", "drop", None, None, "f:1"),
+                                   _c("val", "b.jpg", "set", 3, 1, "f:2")])
+    assert [(r.file_name, r.actions) for r in out["val"]] == [("b.jpg", [1, 0, 0, 1])]
+    assert [e["change"] for e in log] == ["drop", "set"]
+
+
+def test_refuse_an_out_inside_the_image_folder_whose_data_leads_elsewhere(tmp_path):
+    img = tmp_path / "root" / "data"
+    (img / "sub").mkdir(parents=True)
+    (tmp_path / "elsewhere").mkdir()
+    (img / "sub" / "data").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    with pytest.raises(ConfigError, match="would write into the source dataset"):
+        AP._refuse_source_folders(img / "sub", img, tmp_path / "root")
+
+
+def test_read_corrections_passes_the_label_map(tmp_path):
+    from bddoia_tools.labels import Label, LabelMap
+
+    labs = [Label(i, f"X{i}", f"n{i}", lab.group) for i, lab in enumerate(DEFAULT_LABEL_MAP.labels)]
+    lm = LabelMap(tuple(labs), flip_pairs=(), source="t")
+    t = _csv(tmp_path / "t.csv", "split,file_name,label,value\nval,a.jpg,X2,1\n")
+    assert [(c.label, c.value) for c in read_corrections(t, lm)] == [(2, 1)]
+    ls = _ls(tmp_path, [_task({"split": "val", "file_name": "a.jpg"},
+                              _ann(_choice("actions", "n3"), _choice("explanations", "n24")))])
+    got = read_corrections(ls, lm)
+    assert [c.label for c in got if c.value] == [3, 24]
