@@ -551,3 +551,18 @@ def test_audit_beside_foreign_files_needs_force(audited, tmp_path):
     (out / "notes.txt").unlink()
     A.run_audit(config(root, out=out, shard=(1, 2)), predictor=fake_predictor,
                 scorer_factory=fake_scorer_factory)
+
+
+def test_the_audit_says_each_step_as_it_starts(tmp_path):
+    # a person watching a long audit sees which step it is in before that step's own progress
+    root = tmp_path / "steps"
+    make_audit_fixture(root)
+    lines: list[str] = []
+    A.run_audit(config(root), predictor=fake_predictor, scorer_factory=fake_scorer_factory,
+                say=lines.append)
+    n = {s: len(pd.read_parquet(root / "splits" / f"{s}.parquet")) for s in ("train", "val", "test")}
+    steps = [x for x in lines if x.startswith(("scoring ", "fusing ", "writing "))]
+    assert steps == [f"scoring {s}: {n[s]} images" for s in A.AuditConfig(
+        checkpoint=None, splits_dir=root, out=root).splits] + [
+        "fusing the evidence and searching augmentations of the uncertain train images",
+        f"writing the tables to {root / 'audit'}"]

@@ -286,10 +286,12 @@ def _read_manifest(config: AuditConfig, notices: list[str]) -> tuple[Path, Any]:
 
 def _score_splits(config: AuditConfig, tables: Mapping[str, Any], load: Sequence[str],
                   predictor: Predictor, to_scored: Callable[[str, Any], ScoredSplit],
-                  need_val: bool) -> tuple[dict[str, ScoredSplit], ScoredSplit | None,
-                                           dict[str, Any], dict[str, Any]]:
+                  need_val: bool, step: Callable[[str], None]
+                  ) -> tuple[dict[str, ScoredSplit], ScoredSplit | None, dict[str, Any],
+                             dict[str, Any]]:
     """Run the predictor on each split's rows (this shard's; all of val when it fits the
-    thresholds of a sharded audit). Returns ``(scored, val_full, row_tables, preds)``."""
+    thresholds of a sharded audit), saying each split's start to ``step``. Returns
+    ``(scored, val_full, row_tables, preds)``."""
     scored: dict[str, ScoredSplit] = {}
     val_full: ScoredSplit | None = None
     row_tables: dict[str, Any] = {}
@@ -299,6 +301,7 @@ def _score_splits(config: AuditConfig, tables: Mapping[str, Any], load: Sequence
         mask = shard_mask(split, df["file_name"].tolist(), config.shard)
         sub = df[mask].reset_index(drop=True)
         want_full = split == "val" and need_val and config.shard[1] > 1
+        step(f"scoring {split}: {len(df if want_full else sub)} images")
         pred = predictor(split, df if want_full else sub)
         s = to_scored(split, pred)
         expect = (df if want_full else sub)["file_name"].astype(str).tolist()
@@ -411,6 +414,7 @@ def _run_audit(
     train_run: CF.TrainRun | None = None,
 ) -> AuditResult:
     t0 = time.perf_counter()
+    step = say or logging.getLogger("bddoia.audit").info  # a line as each step starts
     _check_config(config, predictor)
     _check_outputs(config.out, config.shard, config.force)
     need_val = config.rules.u_threshold is None or config.rules.h_threshold is None
@@ -440,7 +444,7 @@ def _run_audit(
     else:
         predictor = predictor or model_predictor(config, ckpt)
     scored, val_full, row_tables, preds = _score_splits(config, tables, load, predictor,
-                                                        to_scored, need_val)
+                                                        to_scored, need_val, step)
     if config.folds and "train" in scored:
         scored["train"] = _cross_fitted(config, ckpt, scored["train"], notices, say, train_run)
     elif "train" in scored and predictor is not None and ckpt is not None:
@@ -452,6 +456,8 @@ def _run_audit(
     elif config.augment and "train" in scored:
         factory = scorer_factory or default_scorer_factory(config, ckpt)
         scorer = factory("train", row_tables["train"], preds["train"])
+    step("fusing the evidence" + (" and searching augmentations of the uncertain train images"
+                                  if scorer is not None else ""))
     result = audit_scored(
         scored, audit_rules, val=val_full, label_map=label_map,
         conflicts=duplicate_conflicts(manifest, codes),
@@ -459,6 +465,7 @@ def _run_audit(
         scorer=scorer, augment_batch_size=config.augment_batch_size, progress=progress)
     if ext is not None:
         result = ext.finish(result)
+    step(f"writing the tables to {config.out}")
     files, rows = _write_tables(config, result, load, manifest_path, manifest, label_map,
                                 notices)
     thr = {r["name"]: r["value"] for r in result.thresholds.to_pylist()}
