@@ -114,6 +114,17 @@ def test_bounded_index_edges():
     assert [a.tolist() for a in two] == [[], [], []]
     got = bounded_candidate_pairs(np.array([5, 4, 5], dtype=np.uint64), 0)
     assert [a.tolist() for a in got] == [[0], [2], [0]]
+    # two all-ones hashes lie in the last bucket of every table (the sorted lookup's edge)
+    h = np.r_[np.array([2**64 - 1] * 2, dtype=np.uint64), clusters(9, 2, 10, 3)]
+    i, j, _ = bounded_candidate_pairs(h, 3, key_bits=21, n_perms=1)
+    assert (i[0], j[0]) == (0, 1)
+
+
+def test_bounded_index_default_seed_is_zero():
+    h = clusters(2, 2, 100, 5)  # crowded enough that the bit orders change which pairs are read
+    default = pairs_of(bounded_candidate_pairs(h, 10))
+    assert default == pairs_of(bounded_candidate_pairs(h, 10, seed=0))
+    assert default != pairs_of(bounded_candidate_pairs(h, 10, seed=1))
 
 
 def test_exact_index_edges_and_helpers():
