@@ -401,3 +401,24 @@ def test_read_split_table_messages_exact(tmp_path):
     missing = [c for c in SPLIT_COLUMNS if c not in ("split", "file_name")]
     assert message(e) == (f"{tmp_path / 'val.parquet'}: split table lacks columns {missing}; it "
                           "was written by another tool or version")
+
+
+def test_run_splits_checks_and_locks_as_the_splits_command(tmp_path, monkeypatch):
+    import bddoia_tools.splits as splits_module
+
+    seen = []
+    real_lock, real_check = splits_module.output_lock, splits_module.check_out
+
+    def lock(out, command):
+        seen.append(("lock", command))
+        return real_lock(out, command)
+
+    def check(out, **kw):
+        seen.append(("check", kw["command"]))
+        return real_check(out, **kw)
+
+    monkeypatch.setattr(splits_module, "output_lock", lock)
+    monkeypatch.setattr(splits_module, "check_out", check)
+    rows, _ = seven()
+    run_splits(write(tmp_path / "o", rows))
+    assert seen == [("check", "splits"), ("lock", "splits")]
