@@ -308,9 +308,13 @@ def install_tree(built: str | Path, out: str | Path, command: str, *,
 
 
 def remove_owned(folder: str | Path, command: str) -> list[str]:
-    """Delete the files ``command`` recorded in ``folder`` (and its marker); keep the rest."""
+    """Delete the files ``command`` recorded in ``folder`` (and its marker); keep the rest.
+
+    Returns:
+        The relative paths removed, deepest first, then by name.
+    """
     folder = Path(folder)
-    files = sorted(checked_owned(folder, command), key=lambda r: -r.count("/"))
+    files = sorted(checked_owned(folder, command), key=lambda r: (-r.count("/"), r))
     for rel in files:
         remove_file(folder, rel, source=marker_path(folder, command), hint=_MARKER_HINT)
     remove_empty_dirs(folder, files)

@@ -118,9 +118,18 @@ def test_foreign_entries_exact(tmp_path):
         "b.tmp": "", ".hidden": "", "splits/.bddoia-splits.json": '{"files": {}}',
         "plain/y.txt": "5"})
     (d / "linked").symlink_to(d / "splits", target_is_directory=True)
-    write_marker(d, "clean", ["mine.txt", "sub/x.txt"])
+    put(d, {"deep/er/f.txt": "6"})
+    write_marker(d, "clean", ["mine.txt", "sub/x.txt", "deep/er/f.txt"])
     (d / ".bddoia-broken.json").write_text("[]")
     assert foreign_entries(d) == [".hidden", "b.tmp", "linked", "plain", "user.txt", "z_notes"]
+
+
+def test_foreign_entries_go_on_after_a_folder_with_a_marker(tmp_path):
+    d = tmp_path / "d"
+    put(d, {"a_sub/.bddoia-splits.json": '{"files": {}}'})
+    put(d, {f"f{i}.txt": "x" for i in range(10)})
+    put(d, {"z_sub/.bddoia-splits.json": '{"files": {}}'})
+    assert foreign_entries(d) == [f"f{i}.txt" for i in range(10)]
     assert O._is_temp(".x.tmp") and O._is_temp(".x.bddoia-tmp.wal")
     assert not O._is_temp("x.tmp") and not O._is_temp(".x.tmpl")
 
@@ -209,6 +218,8 @@ def test_claim_files(tmp_path):
                                 "move it away or choose another --out (--force replaces only "
                                 "files bddoia wrote)")
     claim_files(tmp_path / "none", "c", [tmp_path / "none" / "x"])
+    with pytest.raises(OutputExistsError, match="was not written by"):
+        claim_files(out, "c", [out / "missing.txt", out / "b.txt"], force=True)
 
 
 def test_rel(tmp_path, monkeypatch):
@@ -259,6 +270,50 @@ def test_install_tree_exact(tmp_path):
                                                      "same.txt"]
 
 
+def test_install_tree_clash_ellipsis_after_five(tmp_path):
+    for n, tail in ((5, "c0, c1, c2, c3, c4 would"), (6, "c0, c1, c2, c3, c4 … would")):
+        out = put(tmp_path / f"out{n}", {f"c{i}": "user" for i in range(n)})
+        built = put(tmp_path / f"b{n}", {f"c{i}": "new" for i in range(n)})
+        with pytest.raises(OutputExistsError) as e:
+            install_tree(built, out, "r")
+        assert str(e.value).startswith(f"{out}: {tail} be overwritten"), str(e.value)
+
+
+def test_install_tree_into_a_new_nested_folder(tmp_path):
+    out = tmp_path / "a" / "b" / "out"
+    assert install_tree(put(tmp_path / "b", {"f": "1"}), out, "r") == ["f"]
+    assert files(out)["f"] == "1"
+
+
+def test_install_tree_messages_name_the_output(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    out.mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    (out / "figs").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    built = put(tmp_path / "b", {"figs/f.png": "1"})
+    with pytest.raises(UnsafePathError) as e:
+        install_tree(built, out, "report")
+    assert str(e.value) == (f"`bddoia report` output {out}: entry 'figs/f.png' resolves outside "
+                            f"{out} (to {tmp_path / 'elsewhere' / 'f.png'}); it is never "
+                            "followed — replace that symlinked folder by a real one")
+    (out / "figs").unlink()
+    real_mkdir = Path.mkdir
+
+    def swap(self, *a, **kw):  # the folder turns out a symlink leading out once made
+        if self == out / "figs":
+            self.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+            return None
+        return real_mkdir(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "mkdir", swap)
+    with pytest.raises(UnsafePathError) as e:
+        install_tree(built, out, "report")
+    assert str(e.value) == (f"`bddoia report` output {out}: entry 'figs/f.png' resolves outside "
+                            f"{out} (to {tmp_path / 'elsewhere' / 'f.png'}); it is never "
+                            "followed")
+    assert list((tmp_path / "elsewhere").iterdir()) == []
+
+
 def test_install_tree_refuses_a_clash_listing_five(tmp_path):
     out = put(tmp_path / "out", {f"c{i}": "user" for i in range(7)})
     built = put(tmp_path / "b", {f"c{i}": "new" for i in range(7)})
@@ -295,11 +350,12 @@ def test_install_tree_marks_incomplete_while_moving(tmp_path, monkeypatch):
 
 
 def test_remove_owned(tmp_path):
-    d = put(tmp_path / "d", {"a": "1", "s/t/b": "2", "s/u": "3", "user": "4"})
-    write_marker(d, "r", ["a", "s/t/b"])
-    assert remove_owned(d, "r") == ["s/t/b", "a"]
+    d = put(tmp_path / "d", {"a": "1", "s/t/b": "2", "s/u": "3", "user": "4", "z": "5",
+                             "m/n": "6", "c/d/e": "7"})
+    write_marker(d, "r", ["z", "a", "s/t/b", "m/n", "c/d/e"])
+    assert remove_owned(d, "r") == ["c/d/e", "s/t/b", "m/n", "a", "z"]  # deepest, then by name
     assert files(d) == {"s/u": "3", "user": "4"}
-    assert not (d / "s" / "t").exists()
+    assert not (d / "s" / "t").exists() and not (d / "c").exists() and not (d / "m").exists()
     assert remove_owned(d, "r") == []
 
 
@@ -381,6 +437,17 @@ def test_require_complete(tmp_path):
         require_complete(d / "b")
     assert str(e.value) == (f"{d} is incomplete (its last run did not finish; gone missing); "
                             "re-run `bddoia apply` with --force to write it again")
+
+
+def test_require_complete_reads_only_the_markers_listing_the_file(tmp_path):
+    d = put(tmp_path / "d", {"a": "1", "b": "2"})
+    marker_path(d, "aaa").write_text("[]")  # unreadable: skipped
+    write_marker(d, "abc", ["b", "gone"], complete=False)  # lists another file: skipped
+    commit_outputs(d, "clean", ["a"])
+    require_complete(d / "a")
+    (d / "a").write_text("9")
+    with pytest.raises(ManifestError, match="a changed since it was written"):
+        require_complete(d / "a")
 
 
 def test_unfinished_writer(tmp_path):
