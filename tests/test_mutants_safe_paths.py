@@ -195,9 +195,48 @@ def test_replace_file_checks_the_folders_it_made(tmp_path, monkeypatch):
         return real_mkdir(self, *a, **kw)
 
     monkeypatch.setattr(Path, "mkdir", swap)
-    with pytest.raises(UnsafePathError, match="resolves outside"):
-        replace_file(src, d, "s/f", source="m")
+    with pytest.raises(UnsafePathError) as e:
+        replace_file(src, d, "s/f", source="m", hint="h")
+    assert str(e.value) == (f"m: entry 's/f' resolves outside {d} (to {tmp_path / 'o' / 'f'}); "
+                            "it is never followed — h")
     assert list((tmp_path / "o").iterdir()) == [] and src.exists()
+
+
+def test_no_hint_means_no_dash(tmp_path):
+    d = tmp_path / "d"
+    d.mkdir()
+    (tmp_path / "src").write_text("x")
+    msg = "m: entry '../x' has a '..' component; it is never followed"
+    for call in (lambda: remove_file(d, "../x", source="m"),
+                 lambda: replace_file(tmp_path / "src", d, "../x", source="m"),
+                 lambda: link_file(tmp_path, "src", d, "../x", mode="copy", source="m"),
+                 lambda: contained(d, "../x", source="m")):
+        with pytest.raises(UnsafePathError) as e:
+            call()
+        assert str(e.value) == msg
+
+
+def test_link_file_destination_messages_carry_the_hint(tmp_path, monkeypatch):
+    s, out = _src(tmp_path), tmp_path / "out"
+    with pytest.raises(UnsafePathError) as e:
+        link_file(s, "sub/a.jpg", out, "../a.jpg", mode="copy", source="r", hint="h")
+    assert str(e.value) == "r: entry '../a.jpg' has a '..' component; it is never followed — h"
+    (tmp_path / "o").mkdir()
+    real_mkdir = Path.mkdir
+
+    def swap(self, *a, **kw):  # the folder turns out a symlink leading out once made
+        if self == out / "d":
+            self.symlink_to(tmp_path / "o", target_is_directory=True)
+            return None
+        return real_mkdir(self, *a, **kw)
+
+    out.mkdir()
+    monkeypatch.setattr(Path, "mkdir", swap)
+    with pytest.raises(UnsafePathError) as e:
+        link_file(s, "sub/a.jpg", out, "d/a.jpg", mode="copy", source="r", hint="h")
+    assert str(e.value) == (f"r: entry 'd/a.jpg' resolves outside {out} (to "
+                            f"{tmp_path / 'o' / 'a.jpg'}); it is never followed — h")
+    assert list((tmp_path / "o").iterdir()) == []
 
 
 def _src(tmp_path: Path) -> Path:
