@@ -120,11 +120,16 @@ def test_bounded_index_edges():
     assert (i[0], j[0]) == (0, 1)
 
 
-def test_bounded_index_default_seed_is_zero():
-    h = clusters(2, 2, 100, 5)  # crowded enough that the bit orders change which pairs are read
+def test_bounded_index_documented_defaults():
+    """16-bit keys, 4 bit orders of seed 0, caps 8 and 4 x 8: on buckets this crowded each one
+    changes which pairs are read."""
+    h = clusters(2, 2, 100, 5)
     default = pairs_of(bounded_candidate_pairs(h, 10))
-    assert default == pairs_of(bounded_candidate_pairs(h, 10, seed=0))
-    assert default != pairs_of(bounded_candidate_pairs(h, 10, seed=1))
+    assert default == pairs_of(bounded_candidate_pairs(h, 10, key_bits=16, n_perms=4,
+                                                       bucket_cap=8, seed=0, exact_factor=4))
+    for other in ({"seed": 1}, {"exact_factor": 5}, {"bucket_cap": 9}, {"n_perms": 5},
+                  {"key_bits": 15}):
+        assert default != pairs_of(bounded_candidate_pairs(h, 10, **other)), other
 
 
 def test_exact_index_edges_and_helpers():
