@@ -166,3 +166,18 @@ def test_cap_per_image_equals_its_rule():
     assert cap_per_image(ii, jj, key, 1).tolist() == _cap_reference(ii, jj, key, 1).tolist()
     all_kept = cap_per_image(ii, jj, key, 0)
     assert all_kept.dtype == bool and all_kept.tolist() == [True] * 5
+
+
+def test_find_candidates_passes_every_index_setting():
+    from bddoia_tools.near_dup import bounded_candidate_pairs, find_candidates
+
+    rng = np.random.default_rng(4)
+    base = int(rng.integers(0, 2**63)) << 1
+    h = np.array([base ^ sum(1 << int(b) for b in rng.choice(63, 3, replace=False))
+                  for _ in range(120)], dtype=np.uint64)  # one crowded bucket per table
+    cfg = NearDupConfig(hamming_radius=5, max_candidates_per_image=3, key_bits=13, n_perms=2,
+                        bucket_cap=2)
+    got = find_candidates(h, cfg)
+    want = bounded_candidate_pairs(h, 5, 3, 13, 2, 2)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    assert not np.array_equal(got[0], bounded_candidate_pairs(h, 5, 3, 13, 2, 8)[0])
