@@ -70,3 +70,19 @@ def test_format_tables_exact():
 def test_format_tables_of_an_empty_summary():
     assert format_tables(pd.DataFrame([summary_row("rw", "RW", 3, 0.7, 0.02)]).iloc[0:0]) == \
         "\n".join([HEAD.format(n=0), COLUMNS, "", CI_HEAD])
+
+
+def test_summarise_bootstraps_2000_times_by_default():
+    from bddoia_tools.pipelines.ablate import summarise
+
+    names = [f"img{k}" for k in range(10)]
+    gain = np.random.default_rng(1).normal(0.0, 0.2, 10)
+    table = pd.DataFrame([{"variant": v, "seed": 0, **{c: 0.5 for c, _ in TABLE_COLUMNS}}
+                          for v in ("control", "all")])
+    images = pd.concat([pd.DataFrame({"variant": v, "seed": 0, "file_name": names,
+                                      "action_f1": 0.5 + (gain if v == "all" else 0.0),
+                                      "reason_f1": 0.2}) for v in ("control", "all")])
+    ci = summarise(table, images).set_index("variant").loc["all", "ci_lo_action_F1all"]
+    want = paired_bootstrap(0.5 + gain[None, :], np.full((1, 10), 0.5), 2000)[1]
+    assert ci == want and ci != paired_bootstrap(0.5 + gain[None, :], np.full((1, 10), 0.5),
+                                                 2001)[1]

@@ -21,6 +21,9 @@ def test_entropy_of_a_near_certain_label_is_not_rounded_to_zero():
     s = evidential_scores(np.array([[1e17]]), np.array([[1.0]]))
     assert s.entropy[0, 0] == pytest.approx(-1e-17 * np.log2(1e-17), rel=1e-6, abs=0)
     assert binary_entropy_bits(np.array([1.0]))[0] == 0.0  # without q: 1 - p
+    # and the mirror: p = 1e-17 is the small one, q = 1 - 1e-17 rounds to 1.0
+    s = evidential_scores(np.array([[1.0]]), np.array([[1e17]]))
+    assert s.entropy[0, 0] == pytest.approx(-1e-17 * np.log2(1e-17), rel=1e-6, abs=0)
 
 
 def test_evidence_check_bound_and_messages():
