@@ -181,3 +181,40 @@ def test_find_candidates_passes_every_index_setting():
     want = bounded_candidate_pairs(h, 5, 3, 13, 2, 2)
     assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
     assert not np.array_equal(got[0], bounded_candidate_pairs(h, 5, 3, 13, 2, 8)[0])
+
+
+def test_find_near_duplicates_searches_zoom_up_to_the_coarse_limit():
+    import cv2
+
+    a = thumb(1)
+    h, w = a.shape
+    zoom = np.array([[1.03, 0, -0.03 * (w - 1) / 2], [0, 1.03, -0.03 * (h - 1) / 2]], np.float32)
+    imgs = [a, cv2.warpAffine(a, zoom, (w, h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REFLECT)]
+    hashes = np.array([0x1234_5678_9ABC_DEF0, 0x1234_5678_9ABC_DEF3], dtype=np.uint64)
+    cd = float(coarse_distances(coarse_signatures(imgs), np.array([0]), np.array([1]))[0])
+    zoomed, flat = pair_score(*imgs), pair_score(*imgs, zoom=False)
+    assert zoomed < 0.1 < 0.3 < flat  # the zoom search finds the 3 % zoom
+    # the limit is inclusive: at cd the pair is zoom-searched, just below it is not
+    assert find_near_duplicates(hashes, imgs, NearDupConfig(zoom_coarse_max=cd))[3].tolist() == \
+        [zoomed]
+    below = NearDupConfig(zoom_coarse_max=float(np.nextafter(cd, 0)))
+    assert find_near_duplicates(hashes, imgs, below)[3].tolist() == [flat]
+
+
+def test_coarse_distances_of_wide_signatures_do_not_overflow():
+    rng = np.random.default_rng(6)
+    for n, second in ((40_000, rng.permutation(40_000)), (70_000, np.arange(70_000)[::-1])):
+        ranks = np.stack([rng.permutation(n), second])  # 70,000 reversed: a sum above 2**31
+        sig = (ranks / n).astype(np.float32)
+        want = np.abs(ranks[0].astype(np.int64) - ranks[1]).sum() / float(n * n)
+        got = coarse_distances(sig, np.array([0]), np.array([1]))
+        assert got.tolist() == [want]
+
+
+def test_coarse_distances_with_more_workers_than_batches():
+    rng = np.random.default_rng(0)
+    sig = coarse_signatures([rng.integers(0, 256, (54, 96), dtype=np.uint8) for _ in range(4)])
+    ii, jj = np.array([0, 1, 2, 3, 0]), np.array([1, 2, 3, 0, 2])
+    assert coarse_distances(sig, ii, jj, batch=2, workers=8).tolist() == \
+        coarse_distances(sig, ii, jj).tolist()
