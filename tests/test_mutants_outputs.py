@@ -279,6 +279,13 @@ def test_install_tree_clash_ellipsis_after_five(tmp_path):
         assert str(e.value).startswith(f"{out}: {tail} be overwritten"), str(e.value)
 
 
+def test_install_tree_keeps_a_staging_folder_it_cannot_empty(tmp_path):
+    built = put(tmp_path / "b", {"f": "1"})
+    (built / "empty").mkdir()  # no file: not installed, so the staging folder stays
+    assert install_tree(built, tmp_path / "out", "r") == ["f"]
+    assert sorted(p.name for p in built.iterdir()) == ["empty"]
+
+
 def test_install_tree_into_a_new_nested_folder(tmp_path):
     out = tmp_path / "a" / "b" / "out"
     assert install_tree(put(tmp_path / "b", {"f": "1"}), out, "r") == ["f"]
