@@ -422,3 +422,32 @@ def test_run_splits_checks_and_locks_as_the_splits_command(tmp_path, monkeypatch
     rows, _ = seven()
     run_splits(write(tmp_path / "o", rows))
     assert seen == [("check", "splits"), ("lock", "splits")]
+
+
+def test_a_splits_link_leading_out_of_out_is_refused(tmp_path):
+    from bddoia_tools.safe_paths import UnsafePathError
+
+    rows, _ = seven()
+    out = write(tmp_path / "o", rows)
+    (tmp_path / "elsewhere").mkdir()
+    (out / "splits").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(UnsafePathError) as e:
+        run_splits(out)
+    assert message(e) == (f"{out}: entry 'splits' resolves outside {out} (to "
+                          f"{tmp_path / 'elsewhere'}); it is never followed — remove the link "
+                          f"{out / 'splits'} or choose another OUT")
+    assert list((tmp_path / "elsewhere").iterdir()) == []
+
+
+def test_a_video_id_is_kept_and_missing_labels_are_named(tmp_path):
+    rows, _ = seven()
+    inp = load_inputs(write(tmp_path / "o", [*rows, row("test", "x_3.jpg", "clip-9")]))
+    assert inp.records["source_video_id"].iloc[7] == "clip-9"  # not read from the name
+    df = pd.DataFrame(rows)
+    df["actions"] = [None, *df["actions"].iloc[1:]]
+    out = write_frame(tmp_path / "none", df)
+    with pytest.raises(ManifestError) as e:
+        load_inputs(out)
+    assert message(e) == (f"{out / 'manifest.parquet'}: kept record train/a_0.jpg has invalid "
+                          f"actions None (expected {N_ACTIONS} values of 0/1); the manifest is "
+                          "inconsistent; re-run `bddoia clean`")
