@@ -561,9 +561,12 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
     the other folds' rows (val unchanged), then the fold's rows scored by that run's best.pt.
 
     Costs K trainings of ``(K − 1)/K`` of the data; the estimate from the main run's
-    ``metrics.parquet`` is reported first, then a line per fold.
+    ``metrics.parquet`` is reported first, then a line per fold. The training dynamics each
+    fold run recorded (``RUN/dynamics.npz``: its training rows' per-epoch α/β) are kept, as
+    :func:`crossfit_features` keeps its fold models'.
     """
     from bddoia_tools.pipelines.predict import load_model, predict_loaded
+    from bddoia_tools.pipelines.run_dynamics import load_run_dynamics
 
     splits_dir, work = Path(splits_dir), Path(work)
     fit = checkpoint_fit_config(cfg, device)
@@ -589,6 +592,8 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
     trained: dict[int, np.ndarray] = {}
     files: dict[int, tuple[str, ...]] = {}
     secs = []
+    dyn_a: list[np.ndarray] = []  # per fold run: (epochs, n, 25), NaN off its training rows
+    dyn_b: list[np.ndarray] = []
     src_train = splits_dir / "train.parquet"
     schema = pq.read_schema(src_train)
     full_train = pq.read_table(src_train).to_pandas()
@@ -612,6 +617,17 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
         used_names = [str(x) for x in used.column("file_name").to_pylist()]
         trained[f] = np.array(sorted(pos[x] for x in used_names if x in pos), np.int64)
         files[f] = tuple(sorted(used_names))
+        run_dyn = load_run_dynamics(d / "run")
+        if run_dyn is not None:
+            a = np.full((run_dyn.epochs, n, N_LABELS), np.nan, np.float32)
+            b = np.full_like(a, np.nan)
+            cols = [(j, pos[fn]) for j, (s, fn) in enumerate(run_dyn.keys)
+                    if s == "train" and fn in pos]
+            if cols:
+                src, dst = (np.array(c, np.int64) for c in zip(*cols, strict=True))
+                a[:, dst], b[:, dst] = run_dyn.alpha[:, src], run_dyn.beta[:, src]
+            dyn_a.append(a)
+            dyn_b.append(b)
         held = np.nonzero(folds == f)[0]
         fm, fcfg = load_model(best, device)
         pred = predict_loaded(fm, fcfg, splits_dir, "train", cache_dir=cache_dir,
@@ -623,6 +639,9 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
             report(f"fold {f + 1}/{k}: trained on {len(used_names)}, scored {len(held)} "
                    f"({secs[-1]:.0f} s, about {np.mean(secs) * (k - f - 1):.0f} s left)")
     check_out_of_fold(folds, trained)
+    if len(dyn_a) == k:  # every fold run recorded them
+        return CrossFit(alpha, beta, folds, files, secs, np.concatenate(dyn_a),
+                        np.concatenate(dyn_b))
     return CrossFit(alpha, beta, folds, files, secs)
 
 

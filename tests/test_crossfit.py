@@ -293,6 +293,14 @@ def test_audit_folds_trainable_backbone_trains_whole_models(tmp_path):
     ls = pq.read_table(out / "label_scores" / "part-0-of-1.parquet").to_pandas()
     assert ls[ls["split"] == "train"]["fold"].notna().all()
     assert not list(out.glob(".folds.*"))  # the fold runs are temporary
+    # their recorded training dynamics are kept: each image is a training row of 2 fold runs,
+    # each trained best epoch + 1 epochs
+    import torch
+
+    assert "train scored out of fold (3 folds), training_dynamics: 600 rows" in text
+    dyn = pq.read_table(out / "training_dynamics" / "part-0-of-1.parquet").to_pandas()
+    epochs = int(torch.load(run.best_checkpoint, weights_only=True)["epoch"]) + 1
+    assert len(dyn) == 24 * 25 and (dyn["n_records"] == 2 * epochs).all()
 
 
 def test_audit_folds_refuses_bad_values(tmp_path):
