@@ -540,7 +540,8 @@ def report(results: dict[str, dict], noises: list[str], seeds: list[int], shares
             lines.append(f"| {a} | {len(rs)} | {row['looked']:.0f} | {row['fixed']:.1f} | "
                          + " | ".join(cells) + " |")
         lines += ["", "Paired differences (mean over seeds [95 % bootstrap CI], test images "
-                  "resampled within seed, pooled over seeds):", "",
+                  "resampled within seed, pooled over seeds; the interval leaves out how much "
+                  "a retraining moves when a few train labels change):", "",
                   "| arm − baseline | seeds | action F1all | mean label F1 | mean label AUROC |",
                   "|---|---|---|---|---|"]
         for a, b in comparisons(shares):
