@@ -927,3 +927,21 @@ def test_read_corrections_passes_the_label_map(tmp_path):
                               _ann(_choice("actions", "n3"), _choice("explanations", "n24")))])
     got = read_corrections(ls, lm)
     assert [c.label for c in got if c.value] == [3, 24]
+
+
+def test_an_image_folder_of_out_linked_into_the_source_is_refused_naming_the_record(tmp_path):
+    from bddoia_tools.safe_paths import UnsafePathError
+
+    w = tmp_path / "w"
+    root = _copy(w / "root", tmp_path / "secret.png")
+    (w / "data").mkdir()
+    (w / "data" / "sub").symlink_to(root / "data", target_is_directory=True)  # no c.png there
+    fix = _csv(tmp_path / "fix.csv", "split,file_name,label,value\ntrain,a.png,A1,1\n")
+    with pytest.raises(UnsafePathError) as e:
+        AP.apply_corrections(root, fix, w, force=True)
+    assert str(e.value) == (
+        f"train_25k_images_actions.json:images[1] (train/sub/c.png): "
+        f"{w / 'data' / 'sub' / 'c.png'} lies inside the source folder {root / 'data'}; writing "
+        "there would replace a source file — choose another output folder")
+    assert (root / "data" / "sub" / "c.png").read_bytes() == b"sub/c.png"
+    assert not (root / "data" / "c.png").exists()
