@@ -204,8 +204,10 @@ def test_find_near_duplicates_searches_zoom_up_to_the_coarse_limit():
 
 def test_coarse_distances_of_wide_signatures_do_not_overflow():
     rng = np.random.default_rng(6)
-    for n, second in ((40_000, rng.permutation(40_000)), (70_000, np.arange(70_000)[::-1])):
-        ranks = np.stack([rng.permutation(n), second])  # 70,000 reversed: a sum above 2**31
+    for first, second in ((rng.permutation(40_000), rng.permutation(40_000)),
+                          (np.arange(70_000), np.arange(70_000)[::-1])):  # sum n**2 / 2 > 2**31
+        n = len(first)
+        ranks = np.stack([first, second])
         sig = (ranks / n).astype(np.float32)
         want = np.abs(ranks[0].astype(np.int64) - ranks[1]).sum() / float(n * n)
         got = coarse_distances(sig, np.array([0]), np.array([1]))
