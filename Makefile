@@ -44,6 +44,8 @@ MUTATION_DIR ?= .mutation
 MUTATION_FROM ?=
 MUTATION_MODULES ?=
 MUTATION_TESTS ?=
+# mutmut's test processes at once (default: one per CPU)
+MUTATION_CHILDREN ?=
 # docs too: the package links to it (bddoia_tools/docs)
 MUTATION_PATHS := bddoia_tools model pipelines reports tests docs pyproject.toml
 MUTMUT := $(abspath $(VENV))/bin/mutmut
@@ -64,7 +66,7 @@ mutation: $(STAMP)
 	  only_mutate $(MUTATION_MODULES))
 	$(if $(MUTATION_TESTS),$(PY) -c '$(MUTATION_SET)' $(MUTATION_DIR)/pyproject.toml \
 	  pytest_add_cli_args_test_selection $(MUTATION_TESTS))
-	cd $(MUTATION_DIR) && nice -n 10 $(MUTMUT) run > run.log 2>&1 || { tail -c 2000 run.log; exit 1; }
+	cd $(MUTATION_DIR) && nice -n 10 $(MUTMUT) run $(if $(MUTATION_CHILDREN),--max-children $(MUTATION_CHILDREN)) > run.log 2>&1 || { tail -c 2000 run.log; exit 1; }
 	cd $(MUTATION_DIR) && $(MUTMUT) results --all true > results.txt
 	cd $(MUTATION_DIR) && awk '$$2 == "not" { next } { m = $$1; sub(/\.x(_|ǁ).*/, "", m); \
 	    total[m]++; if ($$2 == "killed") killed[m]++; else left[++n] = $$0 } \
