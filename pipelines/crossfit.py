@@ -48,6 +48,7 @@ from bddoia_tools.pipelines.folds import (  # noqa: F401 (re-exported)
     check_out_of_fold,
     group_keys,
 )
+from bddoia_tools.pipelines.run_dynamics import load_run_dynamics
 from bddoia_tools.pipelines.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -566,7 +567,6 @@ def crossfit_checkpoint_runs(checkpoint, cfg: dict, splits_dir, train_df, folds:
     :func:`crossfit_features` keeps its fold models'.
     """
     from bddoia_tools.pipelines.predict import load_model, predict_loaded
-    from bddoia_tools.pipelines.run_dynamics import load_run_dynamics
 
     splits_dir, work = Path(splits_dir), Path(work)
     fit = checkpoint_fit_config(cfg, device)
