@@ -385,7 +385,6 @@ def audit_paths(work: Path, log) -> dict:
     with the augmentation search's scorer and once with :func:`full_image_variant_scores`
     in its place: wall and CPU seconds of each whole audit, and how often the two chose the
     same variant (and how far their u_after differ)."""
-    import shutil
 
     import pyarrow.parquet as pq
 
@@ -396,9 +395,9 @@ def audit_paths(work: Path, log) -> dict:
     tables = {}
     for name in ("resize first", "original"):
         out = work / f"audit_{name.replace(' ', '_')}"
-        shutil.rmtree(out, ignore_errors=True)
+        # force: a re-run replaces this audit's own outputs, never files it did not write
         cfg = A.AuditConfig(checkpoint=work / "runs" / "p1" / "best.pt",
-                            splits_dir=work / "out" / "splits", out=out)
+                            splits_dir=work / "out" / "splits", out=out, force=True)
         ckpt = CheckpointModel(cfg)
 
         def factory(split, df, pred, cfg=cfg, ckpt=ckpt, name=name):

@@ -398,17 +398,19 @@ def retime_main_run(root: Path) -> float:
     main run under the same load."""
     import shutil
 
+    from bddoia_tools.atomic import new_temp_dir
     from bddoia_tools.model.checkpoint import load_checkpoint
     from bddoia_tools.pipelines.train import fold_run
 
     tc = dict(load_checkpoint(root / "run" / "best.pt")["train_config"])
-    out = root / "run-retime"
-    tc.update(out=str(out), force=True, resume=False)
-    t0 = time.perf_counter()
-    fold_run(tc)
-    seconds = time.perf_counter() - t0
-    shutil.rmtree(out, ignore_errors=True)
-    return seconds
+    scratch = new_temp_dir(root / "run-retime")  # made here, so removing it removes only this
+    try:
+        tc.update(out=str(scratch / "run"), force=True, resume=False)
+        t0 = time.perf_counter()
+        fold_run(tc)
+        return time.perf_counter() - t0
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _write_pickle(dest: Path, obj: dict) -> None:
