@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from benchmark_module import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _helper():
-    spec = importlib.util.spec_from_file_location("bench_checkout", ROOT / "benchmarks" /
-                                                  "checkout.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("checkout")
 
 
 def test_a_child_in_the_baseline_checkout_imports_the_baseline(tmp_path, monkeypatch):
@@ -47,11 +43,7 @@ def test_a_folder_without_the_package_is_refused(tmp_path):
 def test_bench_demo_rounds_interleave_abba(monkeypatch):
     """``--rounds K`` alternates the checkouts' order every round, so that a host that drifts
     steadily faster or slower favours neither; every (checkout, mode) gets K runs."""
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_demo", ROOT / "benchmarks" /
-                                                  "bench_demo.py")
-    bd = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bd)
+    bd = load_benchmark("bench_demo")
     calls = []
 
     def fake(a, work, name, src, mode, k):

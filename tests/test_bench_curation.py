@@ -3,13 +3,10 @@ membership check and the paired interval, on tiny data (no training)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
+from benchmark_module import load_benchmark
 from test_apply import make_dataset
 
 from bddoia_tools.apply import apply_corrections
@@ -17,19 +14,12 @@ from bddoia_tools.labels import DEFAULT_LABEL_MAP, N_ACTIONS, N_LABELS
 from bddoia_tools.oia_format import read_dataset
 from bddoia_tools.schema import SPLITS
 
-ROOT = Path(__file__).resolve().parents[1]
 CODES = DEFAULT_LABEL_MAP.codes
 
 
 @pytest.fixture(scope="module")
 def bc():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_curation", ROOT / "benchmarks" /
-                                                  "bench_curation.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_curation"] = mod  # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_curation")
 
 
 def test_top_k_is_exactly_the_highest_scores(bc):

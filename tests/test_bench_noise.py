@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pickle
 from pathlib import Path
@@ -10,18 +9,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from benchmark_module import load_benchmark
 
 from bddoia_tools.labels import N_ACTIONS, N_LABELS
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_noise", ROOT / "benchmarks" /
-                                                  "bench_noise.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_noise")
 
 
 def test_structural_noise_is_planted_in_the_raw_files_and_recorded(tmp_path):

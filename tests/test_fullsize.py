@@ -3,29 +3,22 @@ scores what it says it does (its stage runner, the clean step's recall of plante
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from benchmark_module import load_benchmark
 from matplotlib.axes import Axes
 
 from bddoia_tools.reports import figures
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_fullsize",
-                                                  ROOT / "benchmarks" / "bench_fullsize.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_fullsize")
 
 
 def test_curve_points_keeps_short_curves_and_thins_long_ones_to_the_limit():

@@ -4,13 +4,13 @@ interpolation), and its pixels are those training applies the chosen variant to.
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+from benchmark_module import load_benchmark
 from test_train import make_toy
 
 from bddoia_tools.model.config import ModelConfig
@@ -19,7 +19,6 @@ from bddoia_tools.pipelines import data as D
 from bddoia_tools.pipelines.audit import DEFAULT_GRID
 from bddoia_tools.pipelines.audit.scorer import ModelVariantScorer, scale_boxes
 
-ROOT = Path(__file__).resolve().parents[1]
 ORIGINAL = (384, 256)  # (W, H) of the toy images: 4x the model's input each way
 INPUT = (96, 64)
 NOISE = [k for k, v in enumerate(DEFAULT_GRID) if v.transform == "noise"]
@@ -28,11 +27,7 @@ SAME_PIXELS = [k for k in range(len(DEFAULT_GRID)) if k not in NOISE]
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_fullsize",
-                                                  ROOT / "benchmarks" / "bench_fullsize.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_fullsize")
 
 
 @pytest.fixture(scope="module")
