@@ -52,6 +52,20 @@ def _splits_fixture(root: Path, sizes: dict[str, int], seed: int = 0) -> dict[st
     return out
 
 
+def fixture_predictor(data: dict[str, tuple]):
+    """A predictor (``run_audit(predictor=)``) that returns :func:`_splits_fixture`'s evidence
+    for the rows of each split table it is given."""
+
+    def predictor(split, df):
+        names, y, a, b = data[split]
+        idx = {f: i for i, f in enumerate(names)}
+        sel = np.array([idx[f] for f in df["file_name"]], dtype=np.int64)
+        return SimpleNamespace(file_name=list(df["file_name"]), y=y[sel], alpha=a[sel],
+                               beta=b[sel], p=a[sel] / (a[sel] + b[sel]))
+
+    return predictor
+
+
 def bench_speed(sizes: dict[str, int], repeats: int = 5) -> tuple[list[dict], list[dict]]:
     from bddoia_tools.reports.db import canned_queries, connect_read_only, run_query
 
@@ -72,13 +86,7 @@ def bench_speed(sizes: dict[str, int], repeats: int = 5) -> tuple[list[dict], li
                      "images/s": int(len(y) / best), "target": ">= 5,000 images/s"})
 
         # 2. a full audit, no augmentation search: predictions -> six tables -> Parquet -> DuckDB
-        def predictor(split, df):
-            names, yy, a, b = data[split]
-            idx = {f: i for i, f in enumerate(names)}
-            sel = np.array([idx[f] for f in df["file_name"]], dtype=np.int64)
-            return SimpleNamespace(file_name=list(df["file_name"]), y=yy[sel], alpha=a[sel],
-                                   beta=b[sel], p=a[sel] / (a[sel] + b[sel]))
-
+        predictor = fixture_predictor(data)
         cfg = A.AuditConfig(checkpoint=root / "none.pt", splits_dir=root / "splits",
                             out=root / "audit", augment=False)
         t0 = time.perf_counter()

@@ -254,9 +254,8 @@ def user_view(work: Path, log) -> list[dict]:
     rows) built from synthetic evidence (``bench_audit``'s splits and Beta parameters, no
     images), each as a user runs it."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from types import SimpleNamespace
 
-    from bench_audit import RELEASED, _splits_fixture
+    from bench_audit import RELEASED, _splits_fixture, fixture_predictor
 
     from bddoia_tools.pipelines import audit as A
 
@@ -264,15 +263,7 @@ def user_view(work: Path, log) -> list[dict]:
     audit = root / "audit"
     if not (audit / "label_scores").is_dir():
         t0 = time.perf_counter()
-        data = _splits_fixture(root, RELEASED)
-
-        def predictor(split, df):
-            names, y, a, b = data[split]
-            idx = {f: i for i, f in enumerate(names)}
-            sel = np.array([idx[f] for f in df["file_name"]], dtype=np.int64)
-            return SimpleNamespace(file_name=list(df["file_name"]), y=y[sel], alpha=a[sel],
-                                   beta=b[sel], p=a[sel] / (a[sel] + b[sel]))
-
+        predictor = fixture_predictor(_splits_fixture(root, RELEASED))
         A.run_audit(A.AuditConfig(checkpoint=root / "none.pt", splits_dir=root / "splits",
                                   out=audit, augment=False), predictor=predictor)
         log(f"full-size audit from synthetic evidence in {time.perf_counter() - t0:.1f} s")
