@@ -191,6 +191,15 @@ def flip_labels(y: np.ndarray, label_map: LabelMap = DEFAULT_LABEL_MAP) -> np.nd
     return np.asarray(y)[..., perm]
 
 
+def scale_boxes(boxes: np.ndarray, from_size: tuple[int, int],
+                to_size: tuple[int, int]) -> np.ndarray:
+    """``(k, 4)`` x1, y1, x2, y2 boxes of an image of ``from_size = (W, H)`` in the pixels of
+    the same image resized to ``to_size``."""
+    (w0, h0), (w, h) = from_size, to_size
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    return b * np.array([w / w0, h / h0, w / w0, h / h0], np.float32)
+
+
 def flip_boxes(boxes: np.ndarray, width: float) -> np.ndarray:
     """Mirror ``(n, 4)`` x1, y1, x2, y2 boxes in an image of ``width`` pixels."""
     b = np.asarray(boxes, dtype=np.float32).copy()

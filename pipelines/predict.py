@@ -21,6 +21,7 @@ from bddoia_tools.pipelines.data import (
     base_entries,
     load_split,
     resize,
+    scale_boxes,
     to_tensor_array,
 )
 from bddoia_tools.pipelines.features import (
@@ -216,11 +217,11 @@ def image_outputs(model, config: dict, images: list[np.ndarray], boxes: list[np.
     for s in range(0, n, batch_size):
         imgs, bx, mk = [], [], []
         for img, b in zip(images[s : s + batch_size], boxes[s : s + batch_size], strict=True):
-            h0, w0 = img.shape[:2]
             imgs.append(to_tensor_array(resize(img, (w, h))))
-            b = np.asarray(b, np.float32).reshape(-1, 4)[:pmax]
+            b = scale_boxes(np.asarray(b, np.float32).reshape(-1, 4)[:pmax],
+                            (img.shape[1], img.shape[0]), (w, h))
             scaled = np.zeros((pmax, 4), np.float32)
-            scaled[: len(b)] = b * np.array([w / w0, h / h0, w / w0, h / h0], np.float32)
+            scaled[: len(b)] = b
             m = np.zeros(pmax, bool)
             m[: len(b)] = True
             bx.append(scaled)

@@ -17,7 +17,8 @@ from bddoia_tools.model.config import ModelConfig
 from bddoia_tools.model.registry import create_model
 from bddoia_tools.pipelines import data as D
 from bddoia_tools.pipelines.audit import DEFAULT_GRID
-from bddoia_tools.pipelines.audit.scorer import ModelVariantScorer, scale_boxes
+from bddoia_tools.pipelines.audit.scorer import ModelVariantScorer
+from bddoia_tools.pipelines.data import scale_boxes
 
 ORIGINAL = (384, 256)  # (W, H) of the toy images: 4x the model's input each way
 INPUT = (96, 64)

@@ -133,7 +133,7 @@ class ModelVariantScorer:
         for r in rows:
             img = D.read_image(self.image_paths[r])
             imgs.append(D.resize(img, size))
-            bxs.append(scale_boxes(self.boxes[r], (img.shape[1], img.shape[0]), size))
+            bxs.append(D.scale_boxes(self.boxes[r], (img.shape[1], img.shape[0]), size))
         return imgs, bxs
 
     def __call__(self, rows: Sequence[int], variants: Sequence[Variant]) -> np.ndarray:
@@ -155,15 +155,6 @@ class ModelVariantScorer:
             # within the reasons, so the scope mean is the same before and after remapping.
             out[:, k] = u[:, self.scope_idx].mean(axis=1)
         return out
-
-
-def scale_boxes(boxes: np.ndarray, from_size: tuple[int, int],
-                to_size: tuple[int, int]) -> np.ndarray:
-    """``(k, 4)`` x1, y1, x2, y2 boxes of an image of ``from_size = (W, H)`` in the pixels of
-    the same image resized to ``to_size``."""
-    (w0, h0), (w, h) = from_size, to_size
-    b = np.asarray(boxes, np.float32).reshape(-1, 4)
-    return b * np.array([w / w0, h / h0, w / w0, h / h0], np.float32)
 
 
 def prediction_boxes(pred: Any, df: Any) -> list[np.ndarray]:
