@@ -51,6 +51,7 @@ from bench_noise import (
     average_precision,
     cleanlab_scores,
     load_fits,
+    paired_bootstrap,
     truth_of,
 )
 
@@ -158,17 +159,8 @@ def paired_diff(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], metric: 
     the test images of each seed are resampled (the same rows for both arms) and the
     per-seed differences averaged. ``pairs``: per seed ``(y, p_a, p_b)``."""
     fn = METRICS[metric]
-    g = np.random.default_rng(seed)
-    point = float(np.mean([fn(y, pa) - fn(y, pb) for y, pa, pb in pairs]))
-    diffs = np.empty(reps)
-    for r in range(reps):
-        d = []
-        for y, pa, pb in pairs:
-            idx = g.integers(0, len(y), len(y))
-            d.append(fn(y[idx], pa[idx]) - fn(y[idx], pb[idx]))
-        diffs[r] = np.nanmean(d)
-    lo, hi = np.nanpercentile(diffs, [2.5, 97.5])
-    return point, float(lo), float(hi)
+    return paired_bootstrap([(pa, pb, y) for y, pa, pb in pairs], reps, seed,
+                            metric=lambda p, y: fn(y, p))
 
 
 # ----------------------------------------------------------------------------- one seed's data

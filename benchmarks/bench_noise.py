@@ -100,18 +100,24 @@ def at_k(score: np.ndarray, positive: np.ndarray, k: int) -> tuple[float, float]
 
 
 def paired_bootstrap(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], reps: int = 1000,
-                     seed: int = 0) -> tuple[float, float, float]:
-    """Mean over seeds of AUPRC(a) − AUPRC(b), with a 95 % percentile interval from resampling
-    images within each seed (the same resample for both methods)."""
+                     seed: int = 0, metric=None) -> tuple[float, float, float]:
+    """Mean over seeds of metric(a) − metric(b), with a 95 % percentile interval from
+    resampling images within each seed (the same resample for both methods).
+
+    Args:
+        pairs: per seed ``(a, b, truth)``: each method's per-image values and what they are
+            scored against.
+        metric: ``metric(values, truth) -> float`` (default :func:`average_precision`, AUPRC).
+    """
+    metric = metric or average_precision
     g = np.random.default_rng(seed)
-    point = float(np.mean([average_precision(a, p) - average_precision(b, p)
-                           for a, b, p in pairs]))
+    point = float(np.mean([metric(a, p) - metric(b, p) for a, b, p in pairs]))
     diffs = []
     for _ in range(reps):
         d = []
         for a, b, p in pairs:
             idx = g.integers(0, len(p), len(p))
-            d.append(average_precision(a[idx], p[idx]) - average_precision(b[idx], p[idx]))
+            d.append(metric(a[idx], p[idx]) - metric(b[idx], p[idx]))
         diffs.append(np.nanmean(d))
     lo, hi = np.nanpercentile(diffs, [2.5, 97.5])
     return point, float(lo), float(hi)
